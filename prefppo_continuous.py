@@ -1,0 +1,770 @@
+# PPO on MuJoCo with a reward learned from preferences: Christiano et al., "Deep reinforcement learning from human
+# preferences", NeurIPS 2017 (arXiv:1706.03741). The PPO part follows CleanRL's ppo_continuous_action.py.
+import math
+import os
+import random
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Literal
+
+import gymnasium as gym
+import numpy as np
+import torch
+import tyro
+from gymnasium.wrappers.utils import RunningMeanStd
+from torch import nn, optim
+from torch.distributions.normal import Normal
+from torch.utils.tensorboard import SummaryWriter
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=False`"""
+    cuda: bool = True
+    """if toggled, cuda will be used when it is available"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases"""
+    wandb_project_name: str = "prefppo"
+    """the wandb's project name"""
+    wandb_entity: str | None = None
+    """the entity (team) of wandb's project"""
+    capture_video: bool = False
+    """whether to capture videos of the agent's performance (check out `videos` folder)"""
+    save_model: bool = False
+    """whether to save the policy, the reward ensemble and the preference database into `runs/{run_name}`"""
+
+    # Algorithm specific arguments
+    env_id: str = "Hopper-v5"
+    """the id of the MuJoCo environment (continuous actions)"""
+    total_timesteps: int = 1000000
+    """total timesteps of the experiments, the random-policy phase of preference learning included"""
+    learning_rate: float = 3e-4
+    """the learning rate of the optimizer"""
+    num_envs: int = 1
+    """the number of parallel game environments"""
+    num_steps: int = 2048
+    """the number of steps to run in each environment per policy rollout"""
+    anneal_lr: bool = True
+    """Toggle learning rate annealing for policy and value networks"""
+    gamma: float = 0.99
+    """the discount factor gamma"""
+    gae_lambda: float = 0.95
+    """the lambda for the general advantage estimation"""
+    num_minibatches: int = 32
+    """the number of mini-batches"""
+    update_epochs: int = 10
+    """the K epochs to update the policy"""
+    norm_adv: bool = True
+    """Toggles advantages normalization"""
+    clip_coef: float = 0.2
+    """the surrogate clipping coefficient"""
+    clip_vloss: bool = True
+    """Toggles whether or not to use a clipped loss for the value function, as per the paper."""
+    ent_coef: float = 0.0
+    """coefficient of the entropy"""
+    vf_coef: float = 0.5
+    """coefficient of the value function"""
+    max_grad_norm: float = 0.5
+    """the maximum norm for the gradient clipping"""
+    target_kl: float | None = None
+    """the target KL divergence threshold"""
+    eval_episodes: int = 10
+    """episodes of the standard env run with the final deterministic policy (0 skips the evaluation)"""
+
+    # Preference learning arguments (Sec. 2.2 and App. A.1 of the paper)
+    reward_source: Literal["pref", "env"] = "pref"
+    """`pref`: PPO on the reward learned from preferences; `env`: plain PPO on the env's true reward (the baseline)"""
+    num_labels: int = 1400
+    """the label budget: preference queries answered over the whole run"""
+    segment_length: int | None = None
+    """steps per query segment; default 1.5 s of the task, from rl-teacher's per-env table"""
+    ensemble_size: int = 3
+    """reward predictors in the ensemble, each fitted to its own bootstrap resample (1 turns the ensemble off)"""
+    reward_dropout: float = 0.1
+    """dropout probability in the reward predictors (0 turns it off)"""
+    reward_l2: float = 1e-3
+    """initial L2 coefficient, then adapted to keep validation loss in [1.1, 1.5] x training loss (0 turns L2 off)"""
+    label_noise: float = 0.1
+    """assumed chance that the teacher answers uniformly at random: P' = (1 - noise) P + noise / 2 (0 turns it off)"""
+    query_selection: Literal["disagreement", "random"] = "disagreement"
+    """`disagreement`: ask the pairs whose predicted preference varies most across the ensemble; `random`: any"""
+    candidate_multiplier: int = 10
+    """candidate pairs sampled per query asked, for the disagreement picker"""
+    initial_label_fraction: float = 0.25
+    """share of the budget labelled on rollouts of the randomly initialised policy, before RL starts"""
+    label_schedule_horizon: float = 2e6
+    """T0 of the label rate, proportional to T0 / (T + T0) at RL step T"""
+    pretrain_epochs: int = 200
+    """epochs over the initial labels before RL starts"""
+    reward_epochs: int = 1
+    """epochs over the preference database after each rollout that brought new labels"""
+    reward_batch_size: int = 64
+    """labelled pairs per reward-model minibatch"""
+    reward_learning_rate: float = 3e-4
+    """Adam learning rate of the reward ensemble"""
+
+    # to be filled in runtime
+    batch_size: int = 0
+    """the batch size (computed in runtime)"""
+    minibatch_size: int = 0
+    """the mini-batch size (computed in runtime)"""
+    num_iterations: int = 0
+    """the number of iterations (computed in runtime)"""
+    num_random_iterations: int = 0
+    """rollouts of the initial policy before RL starts (computed in runtime)"""
+
+
+# Segment lengths (steps) of rl-teacher's 1.5 s clips, rl_teacher/envs.py.
+SEGMENT_LENGTH = {"Hopper": 60, "Walker2d": 45, "HalfCheetah": 30, "Swimmer": 60, "Ant": 30, "Reacher": 15}
+
+
+def fail(message: str):
+    """A one-line error and exit code 1, instead of a traceback from deep inside."""
+    raise SystemExit(f"error: {message}")
+
+
+def check_args(args: Args) -> None:
+    """Rejects impossible settings up front, and fills in the per-env defaults."""
+    try:
+        spec = gym.spec(args.env_id)
+    except gym.error.Error as e:
+        fail(f"unknown env id {args.env_id!r} ({e}); pick a MuJoCo env such as Hopper-v5 or HalfCheetah-v5")
+    probe = gym.make(spec)
+    action_space, dt = probe.action_space, getattr(probe.unwrapped, "dt", 0.02)
+    probe.close()
+    if not isinstance(action_space, gym.spaces.Box):
+        fail(
+            f"{args.env_id} has a {action_space} action space; this script needs continuous actions (Box), "
+            "use prefa2c_atari.py for Atari"
+        )
+    args.batch_size = args.num_envs * args.num_steps
+    args.minibatch_size = args.batch_size // args.num_minibatches
+    args.num_iterations = args.total_timesteps // args.batch_size
+    if args.num_iterations < 1:
+        fail(f"--total-timesteps {args.total_timesteps} is less than one rollout ({args.batch_size} steps)")
+    if args.reward_source == "env":
+        return
+    if args.num_labels < 1:
+        fail(f"--num-labels must be at least 1, got {args.num_labels}")
+    if args.ensemble_size < 1:
+        fail(f"--ensemble-size must be at least 1, got {args.ensemble_size}")
+    if not 0 <= args.label_noise < 1:
+        fail(f"--label-noise must be in [0, 1), got {args.label_noise}")
+    if args.segment_length is None:
+        args.segment_length = SEGMENT_LENGTH.get(args.env_id.split("-")[0], min(60, round(1.5 / dt)))
+    horizon = spec.max_episode_steps or math.inf
+    if not 1 <= args.segment_length <= min(horizon, args.num_steps):
+        fail(
+            f"--segment-length {args.segment_length} must be between 1 and the episode length ({horizon}) "
+            f"and the rollout length (--num-steps {args.num_steps})"
+        )
+    # Enough random-policy steps that the initial labels' segments need not overlap: two segments per label.
+    initial_steps = 2 * args.segment_length * math.ceil(args.initial_label_fraction * args.num_labels)
+    args.num_random_iterations = max(1, math.ceil(initial_steps / args.batch_size))
+    if args.num_random_iterations >= args.num_iterations:
+        fail(
+            f"label budget too large for the run: {args.num_labels} labels need {args.num_random_iterations} "
+            f"random-policy rollouts of the {args.num_iterations} in --total-timesteps {args.total_timesteps}; "
+            "lower --num-labels or raise --total-timesteps"
+        )
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Environment
+# ---------------------------------------------------------------------------------------------------------------
+class FixedHorizon(gym.Wrapper):
+    """Hides termination from the learner and the reward model (App. A: a done signal leaks reward information),
+    and reports the return the *standard* env would have given, for evaluation against published PPO numbers."""
+
+    def __init__(self, env: gym.Env, hide_termination: bool):
+        super().__init__(env)
+        self.hide_termination = hide_termination
+
+    def reset(self, **kwargs):
+        self.standard_return, self.standard_length, self.standard_done = 0.0, 0, False
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if not self.standard_done:
+            self.standard_return += float(reward)
+            self.standard_length += 1
+            # v5 envs built with terminate_when_unhealthy=False still know when the standard env would have ended.
+            self.standard_done = terminated or not getattr(self.env.unwrapped, "is_healthy", True)
+        if self.hide_termination:
+            terminated = False
+        if terminated or truncated:
+            info["standard_return"], info["standard_length"] = self.standard_return, self.standard_length
+        return obs, reward, terminated, truncated, info
+
+
+def make_mujoco(env_id: str, fixed_horizon: bool, **kwargs) -> gym.Env:
+    """The standard env, or one that keeps running when unhealthy (then it earns no healthy bonus)."""
+    if fixed_horizon:
+        try:
+            return gym.make(env_id, terminate_when_unhealthy=False, **kwargs)
+        except TypeError:  # HalfCheetah, Swimmer, ...: nothing to switch off, FixedHorizon hides the rest
+            pass
+    return gym.make(env_id, **kwargs)
+
+
+def make_env(env_id, idx, capture_video, run_name, fixed_horizon):
+    def thunk():
+        if capture_video and idx == 0:
+            env = make_mujoco(env_id, fixed_horizon, render_mode="rgb_array")
+            env = gym.wrappers.RecordVideo(env, f"videos/{run_name}")
+        else:
+            env = make_mujoco(env_id, fixed_horizon)
+        env = FixedHorizon(env, hide_termination=fixed_horizon)
+        return gym.wrappers.ClipAction(env)
+
+    return thunk
+
+
+def normalize_obs(raw_obs: np.ndarray, obs_rms: RunningMeanStd) -> np.ndarray:
+    """What the policy sees: CleanRL's NormalizeObservation and clip, kept outside the env so that the reward model
+    gets the raw observations (pitfalls.md: drifting normalisation would move its inputs under it)."""
+    return np.clip((raw_obs - obs_rms.mean) / np.sqrt(obs_rms.var + 1e-8), -10, 10)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Reward ensemble (Sec. 2.2.3, App. A.1)
+# ---------------------------------------------------------------------------------------------------------------
+class EnsembleLinear(nn.Module):
+    """K independent linear layers applied in one batched matmul, so the whole ensemble trains in one pass."""
+
+    def __init__(self, ensemble_size: int, in_features: int, out_features: int):
+        super().__init__()
+        bound = 1 / math.sqrt(in_features)  # nn.Linear's default initialisation, per member
+        self.weight = nn.Parameter(torch.empty(ensemble_size, in_features, out_features).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(ensemble_size, 1, out_features).uniform_(-bound, bound))
+
+    def forward(self, x):  # (n, in) shared by all members, or (K, n, in) one batch per member
+        return torch.matmul(x, self.weight) + self.bias
+
+
+class RewardEnsemble(nn.Module):
+    """K predictors r(o, a): 2 hidden layers of 64, leaky ReLU 0.01 (App. A.1), dropout."""
+
+    def __init__(self, obs_dim: int, act_dim: int, ensemble_size: int, dropout: float):
+        super().__init__()
+        k = ensemble_size
+        self.net = nn.Sequential(
+            EnsembleLinear(k, obs_dim + act_dim, 64), nn.LeakyReLU(0.01), nn.Dropout(dropout),
+            EnsembleLinear(k, 64, 64), nn.LeakyReLU(0.01), nn.Dropout(dropout),
+            EnsembleLinear(k, 64, 1),
+        )  # fmt: skip
+        self.register_buffer("member_mean", torch.zeros(k))
+        self.register_buffer("member_std", torch.ones(k))
+        self.register_buffer("reward_mean", torch.zeros(()))
+        self.register_buffer("reward_std", torch.ones(()))
+
+    def member_rewards(self, obs, actions, per_member=False):
+        """Per-step reward of every member, (K, ...): inputs (..., D) are shared by all members; with per_member,
+        inputs (K, ..., D) give each member its own batch."""
+        x = torch.cat([obs, actions], -1)
+        lead = x.shape[1:-1] if per_member else x.shape[:-1]
+        flat = x.reshape(x.shape[0], -1, x.shape[-1]) if per_member else x.reshape(-1, x.shape[-1])
+        return self.net(flat).reshape(-1, *lead)
+
+    def segment_returns(self, seg_obs, seg_actions, per_member=False):
+        """Summed, undiscounted reward of each segment per member (Eq. 1): (..., L, D) -> (K, ...)."""
+        return self.member_rewards(seg_obs, seg_actions, per_member).sum(-1)
+
+    def forward(self, obs, actions):
+        """The reward given to PPO: members normalised on their own, averaged, normalised again (Sec. 2.2.3)."""
+        members = self.member_rewards(obs, actions).movedim(0, -1)
+        return (((members - self.member_mean) / self.member_std).mean(-1) - self.reward_mean) / self.reward_std
+
+    @torch.no_grad()
+    def fit_normalization(self, obs, actions):
+        """Sets every member, and their mean, to zero mean and unit std on the given steps."""
+        self.eval()
+        members = self.member_rewards(obs, actions)
+        self.member_mean, self.member_std = members.mean(1), members.std(1).clamp_min(1e-8)
+        self.reward_mean.zero_(), self.reward_std.fill_(1.0)
+        reward = self(obs, actions)
+        self.reward_mean, self.reward_std = reward.mean(), reward.std().clamp_min(1e-8)
+
+    def l2_penalty(self):
+        """Sum of squared weights, per member: (K,)."""
+        return sum(layer.weight.pow(2).sum((1, 2)) for layer in self.net if isinstance(layer, EnsembleLinear))
+
+
+def preference_loss(returns, mu, label_noise):
+    """Bradley-Terry cross-entropy (Eq. 1-2) with the label-noise mixture P' = (1 - e) P + e / 2 (Sec. 2.2.3).
+    returns: (..., 2) summed rewards of the two segments; mu: (...) probability that the first is preferred."""
+    logit = returns[..., 0] - returns[..., 1]
+    log_keep = math.log1p(-label_noise)
+    log_random = torch.full_like(logit, math.log(label_noise / 2) if label_noise > 0 else -math.inf)
+    log_p_first = torch.logaddexp(log_keep + nn.functional.logsigmoid(logit), log_random)
+    log_p_second = torch.logaddexp(log_keep + nn.functional.logsigmoid(-logit), log_random)
+    return -(mu * log_p_first + (1 - mu) * log_p_second)
+
+
+def adapt_l2(l2_coef, train_loss, val_loss, factor=1.1):
+    """Raises L2 where validation loss exceeds 1.5x training loss, lowers it below 1.1x (App. A)."""
+    ratio = val_loss / train_loss
+    return torch.where(ratio > 1.5, l2_coef * factor, torch.where(ratio < 1.1, l2_coef / factor, l2_coef))
+
+
+class PreferenceDB:
+    """The labelled pairs D: both segments' (raw obs, action), the label mu = P(first preferred), the true returns
+    (for diagnostics only), and per member a Poisson(1) bootstrap count: a count of 0, chance 1/e, puts the pair
+    in that member's held-out validation set (Sec. 2.2.3: bootstrap resamples, 1/e held out)."""
+
+    def __init__(self, capacity, segment_length, obs_dim, act_dim, ensemble_size):
+        self.size = 0
+        self.obs = torch.zeros(capacity, 2, segment_length, obs_dim)
+        self.actions = torch.zeros(capacity, 2, segment_length, act_dim)
+        self.mu = torch.zeros(capacity)
+        self.true_returns = torch.zeros(capacity, 2)
+        self.counts = torch.zeros(capacity, ensemble_size)
+
+    def __len__(self):
+        return self.size
+
+    def add(self, obs, actions, mu, true_returns):
+        new = slice(self.size, self.size + len(mu))
+        self.obs[new], self.actions[new], self.mu[new], self.true_returns[new] = obs, actions, mu, true_returns
+        self.counts[new] = torch.poisson(torch.ones(len(mu), self.counts.shape[1]))
+        self.size += len(mu)
+        starved = self.counts[: self.size].sum(0) == 0  # every member needs at least one training pair
+        self.counts[self.size - 1, starved] = 1
+
+    def state_dict(self):
+        n = self.size
+        return {"obs": self.obs[:n], "actions": self.actions[:n], "mu": self.mu[:n],
+                "true_returns": self.true_returns[:n], "counts": self.counts[:n]}  # fmt: skip
+
+
+def evaluate_reward_ensemble(reward_ensemble, db, label_noise, device):
+    """Per member: loss on its bootstrap (training) pairs and on its held-out pairs, and held-out accuracy."""
+    n = len(db)
+    reward_ensemble.eval()
+    with torch.no_grad():
+        returns = reward_ensemble.segment_returns(db.obs[:n].to(device), db.actions[:n].to(device))  # (K, n, 2)
+        mu = db.mu[:n].to(device)
+        loss = preference_loss(returns, mu, label_noise)
+        in_bag = db.counts[:n].T.to(device) > 0
+        held_out, decided = ~in_bag, (mu != 0.5)
+        correct = ((returns[..., 0] > returns[..., 1]).float() == mu).float()
+        train_loss = (loss * in_bag).sum(1) / in_bag.sum(1).clamp_min(1)
+        val_loss = (loss * held_out).sum(1) / held_out.sum(1).clamp_min(1)
+        val_accuracy = (correct * held_out * decided).sum(1) / (held_out * decided).sum(1).clamp_min(1)
+    return train_loss, val_loss, val_accuracy, held_out.any(1)
+
+
+def train_reward_ensemble(reward_ensemble, optimizer, db, l2_coef, epochs, batch_size, label_noise, device):
+    """Each epoch every member sees |D| pairs drawn from its bootstrap resample, all members in one pass."""
+    n = len(db)
+    weights = db.counts[:n].T  # (K, n)
+    reward_ensemble.train()
+    for _ in range(epochs):
+        order = torch.multinomial(weights, n, replacement=True)  # (K, n)
+        for start in range(0, n, batch_size):
+            idx = order[:, start : start + batch_size]
+            returns = reward_ensemble.segment_returns(db.obs[idx].to(device), db.actions[idx].to(device), True)
+            loss = preference_loss(returns, db.mu[idx].to(device), label_noise).mean(1)
+            optimizer.zero_grad()
+            (loss + l2_coef * reward_ensemble.l2_penalty()).sum().backward()
+            optimizer.step()
+    train_loss, val_loss, val_accuracy, has_val = evaluate_reward_ensemble(reward_ensemble, db, label_noise, device)
+    l2_coef = torch.where(has_val, adapt_l2(l2_coef, train_loss, val_loss), l2_coef)
+    return l2_coef, train_loss, val_loss, val_accuracy
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Query picker
+# ---------------------------------------------------------------------------------------------------------------
+class SegmentPool:
+    """The latest rollouts, raw, from which candidate segments are cut; a segment never spans an episode end."""
+
+    def __init__(self, num_rollouts: int, segment_length: int):
+        self.rollouts = deque(maxlen=num_rollouts)
+        self.segment_length = segment_length
+
+    def add(self, raw_obs, actions, true_rewards, episode_ends):
+        num_steps, L = raw_obs.shape[0], self.segment_length
+        ends_before = torch.cat([torch.zeros_like(episode_ends[:1]), episode_ends.cumsum(0)])  # (T+1, E)
+        # start t is valid when no episode ends on steps t .. t+L-2 (it may end on the segment's last step)
+        ends_inside = ends_before[L - 1 : num_steps] - ends_before[: num_steps - L + 1]
+        starts = (ends_inside == 0).nonzero()  # (m, 2): step, env
+        self.rollouts.append((raw_obs.cpu(), actions.cpu(), true_rewards.cpu(), starts.cpu()))
+
+    def all_steps(self):
+        obs, actions, _, _ = zip(*self.rollouts, strict=True)
+        return torch.cat(obs).flatten(0, 1), torch.cat(actions).flatten(0, 1)
+
+    def sample_pairs(self, num_pairs: int):
+        """Uniform over valid segments of the pool: obs (n, 2, L, D), actions (n, 2, L, A), true rewards (n, 2, L)."""
+        obs, actions, rewards, starts = zip(*self.rollouts, strict=True)
+        obs, actions, rewards = torch.stack(obs), torch.stack(actions), torch.stack(rewards)
+        starts = torch.cat([torch.nn.functional.pad(s, (1, 0), value=i) for i, s in enumerate(starts)])
+        picked = starts[torch.randint(len(starts), (2 * num_pairs,))]
+        rollout, env = picked[:, :1], picked[:, 2:]
+        steps = picked[:, 1:2] + torch.arange(self.segment_length)
+        pair = (num_pairs, 2, self.segment_length)
+        return (obs[rollout, steps, env].view(*pair, -1), actions[rollout, steps, env].view(*pair, -1),
+                rewards[rollout, steps, env].view(pair))  # fmt: skip
+
+
+def pick_queries(reward_ensemble, seg_obs, seg_actions, num_queries, query_selection):
+    """Indices of the candidate pairs to ask: those whose predicted P[first preferred] varies most across the
+    ensemble (Sec. 2.2.4), or the first ones, since candidates are already drawn at random."""
+    if query_selection == "random":
+        return torch.arange(num_queries)
+    reward_ensemble.eval()
+    with torch.no_grad():
+        returns = reward_ensemble.segment_returns(seg_obs, seg_actions)
+        p_first = torch.sigmoid(returns[..., 0] - returns[..., 1])  # (K, n)
+    return p_first.var(0, unbiased=False).topk(num_queries).indices.cpu()
+
+
+def labels_wanted(rl_step: int, rl_total_steps: int, num_labels: int, initial_fraction: float, horizon: float) -> int:
+    """Labels the schedule wants by RL step T: the initial share at T = 0, then a rate proportional to
+    horizon / (T + horizon) (App. A.1), integrated and rescaled so the whole budget is spent at the end."""
+    initial = math.ceil(initial_fraction * num_labels)
+    spent = math.log1p(rl_step / horizon) / math.log1p(rl_total_steps / horizon)
+    return min(num_labels, initial + math.floor((num_labels - initial) * min(1.0, spent) + 1e-9))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Oracle teacher
+# ---------------------------------------------------------------------------------------------------------------
+def oracle_label(true_returns):
+    """The paper's synthetic teacher: prefers the segment with the higher true return; equal returns give 0.5.
+    true_returns: (n, 2); returns mu = P(first preferred), (n,)."""
+    return (torch.sign(true_returns[:, 0] - true_returns[:, 1]) + 1) / 2
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# PPO learner
+# ---------------------------------------------------------------------------------------------------------------
+def layer_init(layer, std=2**0.5, bias_const=0.0):
+    torch.nn.init.orthogonal_(layer.weight, std)
+    torch.nn.init.constant_(layer.bias, bias_const)
+    return layer
+
+
+class Agent(nn.Module):
+    def __init__(self, envs):
+        super().__init__()
+        obs_dim = np.array(envs.single_observation_space.shape).prod()
+        act_dim = np.prod(envs.single_action_space.shape)
+        self.critic = nn.Sequential(
+            layer_init(nn.Linear(obs_dim, 64)), nn.Tanh(),
+            layer_init(nn.Linear(64, 64)), nn.Tanh(),
+            layer_init(nn.Linear(64, 1), std=1.0),
+        )  # fmt: skip
+        self.actor_mean = nn.Sequential(
+            layer_init(nn.Linear(obs_dim, 64)), nn.Tanh(),
+            layer_init(nn.Linear(64, 64)), nn.Tanh(),
+            layer_init(nn.Linear(64, act_dim), std=0.01),
+        )  # fmt: skip
+        self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
+
+    def get_value(self, x):
+        return self.critic(x)
+
+    def get_action_and_value(self, x, action=None):
+        action_mean = self.actor_mean(x)
+        probs = Normal(action_mean, torch.exp(self.actor_logstd.expand_as(action_mean)))
+        if action is None:
+            action = probs.sample()
+        return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.critic(x)
+
+
+def evaluate_policy(agent, obs_rms, env_id, episodes, seed, device):
+    """True returns of the deterministic policy on the standard env, with its own termination."""
+    env = gym.wrappers.ClipAction(gym.make(env_id))
+    returns = []
+    for episode in range(episodes):
+        raw_obs, _ = env.reset(seed=seed + episode)
+        episode_return, done = 0.0, False
+        while not done:
+            with torch.no_grad():
+                obs = torch.tensor(normalize_obs(raw_obs, obs_rms), dtype=torch.float32, device=device)
+                action = agent.actor_mean(obs[None])[0].cpu().numpy()
+            raw_obs, reward, terminated, truncated, _ = env.step(action)
+            episode_return += float(reward)
+            done = terminated or truncated
+        returns.append(episode_return)
+    env.close()
+    return returns
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    check_args(args)
+    preferences = args.reward_source == "pref"
+    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    if args.track:
+        import wandb
+
+        wandb.init(
+            project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+            config=vars(args), name=run_name, monitor_gym=True, save_code=True,
+        )  # fmt: skip
+    if args.capture_video:
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering
+    writer = SummaryWriter(f"runs/{run_name}")
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in vars(args).items()),
+    )
+
+    # TRY NOT TO MODIFY: seeding
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    # env setup: fixed-horizon episodes for preference learning (App. A), the standard env for the baseline.
+    # SAME_STEP autoreset keeps every stored step a real transition (gymnasium 1.x defaults to NEXT_STEP).
+    envs = gym.vector.SyncVectorEnv(
+        [make_env(args.env_id, i, args.capture_video, run_name, preferences) for i in range(args.num_envs)],
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    )
+    obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
+    action_low = torch.tensor(envs.single_action_space.low, device=device)
+    action_high = torch.tensor(envs.single_action_space.high, device=device)
+    obs_rms, return_rms = RunningMeanStd(shape=(obs_dim,)), RunningMeanStd(shape=())
+
+    agent = Agent(envs).to(device)
+    optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+    if preferences:
+        reward_ensemble = RewardEnsemble(obs_dim, act_dim, args.ensemble_size, args.reward_dropout).to(device)
+        reward_optimizer = optim.Adam(reward_ensemble.parameters(), lr=args.reward_learning_rate)
+        l2_coef = torch.full((args.ensemble_size,), args.reward_l2, device=device)
+        db = PreferenceDB(args.num_labels, args.segment_length, obs_dim, act_dim, args.ensemble_size)
+        pool = SegmentPool(args.num_random_iterations, args.segment_length)
+
+    # ALGO Logic: Storage setup
+    obs = torch.zeros((args.num_steps, args.num_envs, obs_dim)).to(device)
+    raw_obs = torch.zeros((args.num_steps, args.num_envs, obs_dim)).to(device)
+    actions = torch.zeros((args.num_steps, args.num_envs, act_dim)).to(device)
+    logprobs = torch.zeros((args.num_steps, args.num_envs)).to(device)
+    true_rewards = torch.zeros((args.num_steps, args.num_envs)).to(device)
+    dones = torch.zeros((args.num_steps, args.num_envs)).to(device)
+    terminations = torch.zeros((args.num_steps, args.num_envs)).to(device)
+    episode_ends = torch.zeros((args.num_steps, args.num_envs)).to(device)
+    values = torch.zeros((args.num_steps, args.num_envs)).to(device)
+    discounted_return = np.zeros(args.num_envs)
+    learned_return = np.zeros(args.num_envs)
+
+    # TRY NOT TO MODIFY: start the game
+    global_step = 0
+    start_time = time.time()
+    next_raw_obs, _ = envs.reset(seed=args.seed)
+    envs.action_space.seed(args.seed)
+    next_done = torch.zeros(args.num_envs).to(device)
+    rl_total_steps = (args.num_iterations - args.num_random_iterations) * args.batch_size
+
+    for iteration in range(1, args.num_iterations + 1):
+        rl_iteration = iteration - args.num_random_iterations  # <= 0 while the initial policy collects labels
+        if args.anneal_lr and rl_iteration > 0:
+            frac = 1.0 - (rl_iteration - 1.0) / (args.num_iterations - args.num_random_iterations)
+            optimizer.param_groups[0]["lr"] = frac * args.learning_rate
+
+        for step in range(args.num_steps):
+            global_step += args.num_envs
+            obs_rms.update(next_raw_obs)
+            next_obs = torch.tensor(normalize_obs(next_raw_obs, obs_rms), dtype=torch.float32, device=device)
+            obs[step], raw_obs[step], dones[step] = next_obs, torch.tensor(next_raw_obs, device=device), next_done
+
+            # ALGO LOGIC: action logic
+            with torch.no_grad():
+                action, logprob, _, value = agent.get_action_and_value(next_obs)
+                values[step] = value.flatten()
+            actions[step] = action
+            logprobs[step] = logprob
+
+            # TRY NOT TO MODIFY: execute the game and log data.
+            next_raw_obs, reward, terminated, truncated, infos = envs.step(action.cpu().numpy())
+            next_done = torch.tensor(np.logical_or(terminated, truncated), dtype=torch.float32, device=device)
+            true_rewards[step] = torch.tensor(reward, device=device)
+            terminations[step] = torch.tensor(terminated, dtype=torch.float32, device=device)
+            episode_ends[step] = next_done
+            final_info = infos.get("final_info", {})
+            for i in np.flatnonzero(final_info.get("_standard_return", [])):
+                print(f"global_step={global_step}, episodic_return={final_info['standard_return'][i]:.1f}")
+                writer.add_scalar("charts/episodic_return", final_info["standard_return"][i], global_step)
+                writer.add_scalar("charts/episodic_length", final_info["standard_length"][i], global_step)
+
+        # PREFERENCES: ask the teacher for the labels the schedule wants now, refit the reward, relabel the rollout
+        if preferences:
+            executed_actions = torch.max(torch.min(actions, action_high), action_low)
+            pool.add(raw_obs, executed_actions, true_rewards, episode_ends)
+            rl_step = rl_iteration * args.batch_size
+            num_new = 0
+            if rl_iteration >= 0:
+                num_new = (
+                    labels_wanted(rl_step, rl_total_steps, args.num_labels, args.initial_label_fraction,
+                                  args.label_schedule_horizon) - len(db)
+                )  # fmt: skip
+            if num_new > 0:
+                cand_obs, cand_actions, cand_rewards = pool.sample_pairs(num_new * args.candidate_multiplier)
+                picked = pick_queries(
+                    reward_ensemble, cand_obs.to(device), cand_actions.to(device), num_new, args.query_selection
+                )
+                true_segment_returns = cand_rewards[picked].sum(-1)
+                db.add(cand_obs[picked], cand_actions[picked], oracle_label(true_segment_returns), true_segment_returns)
+                l2_coef, train_loss, val_loss, val_accuracy = train_reward_ensemble(
+                    reward_ensemble, reward_optimizer, db, l2_coef,
+                    args.pretrain_epochs if rl_iteration == 0 else args.reward_epochs,
+                    args.reward_batch_size, args.label_noise, device,
+                )  # fmt: skip
+                reward_ensemble.fit_normalization(*(x.to(device) for x in pool.all_steps()))
+                writer.add_scalar("reward/labels", len(db), global_step)
+                writer.add_scalar("reward/train_loss", train_loss.mean().item(), global_step)
+                writer.add_scalar("reward/val_loss", val_loss.mean().item(), global_step)
+                writer.add_scalar("reward/val_accuracy", val_accuracy.mean().item(), global_step)
+                writer.add_scalar("reward/l2_coef", l2_coef.mean().item(), global_step)
+            if rl_iteration <= 0:  # the initial policy only collects experience for the first labels
+                sps = int(global_step / (time.time() - start_time))
+                print(f"global_step={global_step}, random-policy phase, SPS={sps}")
+                continue
+            reward_ensemble.eval()
+            with torch.no_grad():
+                rewards = reward_ensemble(raw_obs, executed_actions)
+            correlation = torch.corrcoef(torch.stack([rewards.flatten(), true_rewards.flatten()]))[0, 1]
+            writer.add_scalar("reward/true_reward_correlation", correlation.item(), global_step)
+        else:
+            rewards = true_rewards
+
+        # Scale rewards by the running std of the discounted return, exactly as CleanRL's NormalizeReward and
+        # TransformReward(clip 10) do, so both reward sources meet the same PPO with its tuned defaults.
+        step_rewards, step_terminations = rewards.cpu().numpy(), terminations.cpu().numpy()
+        scaled_rewards = np.zeros_like(step_rewards)
+        for step in range(args.num_steps):
+            discounted_return = discounted_return * args.gamma * (1 - step_terminations[step]) + step_rewards[step]
+            return_rms.update(discounted_return)
+            scaled_rewards[step] = np.clip(step_rewards[step] / np.sqrt(return_rms.var + 1e-8), -10, 10)
+        scaled_rewards = torch.tensor(scaled_rewards, device=device)
+        if preferences:
+            for step, step_ends in enumerate(episode_ends.cpu().numpy()):
+                learned_return += step_rewards[step]
+                for i in np.flatnonzero(step_ends):
+                    writer.add_scalar("charts/learned_return", learned_return[i], global_step)
+                    learned_return[i] = 0.0
+
+        # bootstrap value if not done
+        with torch.no_grad():
+            next_obs = torch.tensor(normalize_obs(next_raw_obs, obs_rms), dtype=torch.float32, device=device)
+            next_value = agent.get_value(next_obs).reshape(1, -1)
+            advantages = torch.zeros_like(scaled_rewards).to(device)
+            lastgaelam = 0
+            for t in reversed(range(args.num_steps)):
+                if t == args.num_steps - 1:
+                    nextnonterminal = 1.0 - next_done
+                    nextvalues = next_value
+                else:
+                    nextnonterminal = 1.0 - dones[t + 1]
+                    nextvalues = values[t + 1]
+                delta = scaled_rewards[t] + args.gamma * nextvalues * nextnonterminal - values[t]
+                advantages[t] = lastgaelam = delta + args.gamma * args.gae_lambda * nextnonterminal * lastgaelam
+            returns = advantages + values
+
+        # flatten the batch
+        b_obs = obs.reshape((-1, obs_dim))
+        b_logprobs = logprobs.reshape(-1)
+        b_actions = actions.reshape((-1, act_dim))
+        b_advantages = advantages.reshape(-1)
+        b_returns = returns.reshape(-1)
+        b_values = values.reshape(-1)
+
+        # Optimizing the policy and value network
+        b_inds = np.arange(args.batch_size)
+        clipfracs = []
+        for _epoch in range(args.update_epochs):
+            np.random.shuffle(b_inds)
+            for start in range(0, args.batch_size, args.minibatch_size):
+                end = start + args.minibatch_size
+                mb_inds = b_inds[start:end]
+
+                _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_obs[mb_inds], b_actions[mb_inds])
+                logratio = newlogprob - b_logprobs[mb_inds]
+                ratio = logratio.exp()
+
+                with torch.no_grad():
+                    # calculate approx_kl http://joschu.net/blog/kl-approx.html
+                    old_approx_kl = (-logratio).mean()
+                    approx_kl = ((ratio - 1) - logratio).mean()
+                    clipfracs += [((ratio - 1.0).abs() > args.clip_coef).float().mean().item()]
+
+                mb_advantages = b_advantages[mb_inds]
+                if args.norm_adv:
+                    mb_advantages = (mb_advantages - mb_advantages.mean()) / (mb_advantages.std() + 1e-8)
+
+                # Policy loss
+                pg_loss1 = -mb_advantages * ratio
+                pg_loss2 = -mb_advantages * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)
+                pg_loss = torch.max(pg_loss1, pg_loss2).mean()
+
+                # Value loss
+                newvalue = newvalue.view(-1)
+                if args.clip_vloss:
+                    v_loss_unclipped = (newvalue - b_returns[mb_inds]) ** 2
+                    v_clipped = b_values[mb_inds] + torch.clamp(
+                        newvalue - b_values[mb_inds], -args.clip_coef, args.clip_coef
+                    )
+                    v_loss_clipped = (v_clipped - b_returns[mb_inds]) ** 2
+                    v_loss = 0.5 * torch.max(v_loss_unclipped, v_loss_clipped).mean()
+                else:
+                    v_loss = 0.5 * ((newvalue - b_returns[mb_inds]) ** 2).mean()
+
+                entropy_loss = entropy.mean()
+                loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef
+
+                optimizer.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                optimizer.step()
+
+            if args.target_kl is not None and approx_kl > args.target_kl:
+                break
+
+        y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
+        var_y = np.var(y_true)
+        explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
+
+        # TRY NOT TO MODIFY: record rewards for plotting purposes
+        writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
+        writer.add_scalar("losses/value_loss", v_loss.item(), global_step)
+        writer.add_scalar("losses/policy_loss", pg_loss.item(), global_step)
+        writer.add_scalar("losses/entropy", entropy_loss.item(), global_step)
+        writer.add_scalar("losses/old_approx_kl", old_approx_kl.item(), global_step)
+        writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
+        writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
+        writer.add_scalar("losses/explained_variance", explained_var, global_step)
+        sps = int(global_step / (time.time() - start_time))
+        labels = f", labels={len(db)}, reward_val_accuracy={val_accuracy.mean().item():.3f}" if preferences else ""
+        print(f"global_step={global_step}, SPS={sps}{labels}")
+        writer.add_scalar("charts/SPS", sps, global_step)
+
+    if args.eval_episodes > 0:
+        eval_returns = evaluate_policy(agent, obs_rms, args.env_id, args.eval_episodes, args.seed + 10_000, device)
+        for episode, episode_return in enumerate(eval_returns):
+            writer.add_scalar("eval/episodic_return", episode_return, episode)
+        print(f"eval: true return over {args.eval_episodes} episodes of the standard env, "
+              f"mean={np.mean(eval_returns):.1f} std={np.std(eval_returns):.1f}")  # fmt: skip
+
+    if args.save_model:
+        model_path = f"runs/{run_name}/{args.exp_name}.cleanrl_model"
+        checkpoint = {"args": vars(args), "agent": agent.state_dict(),
+                      "obs_rms": {"mean": obs_rms.mean, "var": obs_rms.var, "count": obs_rms.count}}  # fmt: skip
+        if preferences:
+            checkpoint.update(reward_ensemble=reward_ensemble.state_dict(), preferences=db.state_dict())
+        torch.save(checkpoint, model_path)
+        print(f"model saved to {model_path}")
+
+    envs.close()
+    writer.close()
