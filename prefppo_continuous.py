@@ -86,8 +86,8 @@ class Args:
     """steps per query segment; default 1.5 s of the task, from rl-teacher's per-env table"""
     ensemble_size: int = 3
     """reward predictors in the ensemble, each fitted to its own bootstrap resample (1 turns the ensemble off)"""
-    reward_dropout: float = 0.1
-    """dropout probability in the reward predictors (0 turns it off)"""
+    reward_dropout: float = 0.0
+    """dropout probability in the reward predictors; the paper uses dropout "in some domains" (Sec. 2.2.3): Atari"""
     reward_l2: float = 1e-3
     """initial L2 coefficient, then adapted to keep validation loss in [1.1, 1.5] x training loss (0 turns L2 off)"""
     label_noise: float = 0.1
@@ -102,8 +102,8 @@ class Args:
     """T0 of the label rate, proportional to T0 / (T + T0) at RL step T"""
     pretrain_epochs: int = 200
     """epochs over the initial labels before RL starts"""
-    reward_epochs: int = 1
-    """epochs over the preference database after each rollout that brought new labels"""
+    reward_updates: int = 2
+    """reward-model minibatch updates after every rollout (the paper fits the reward continuously, asynchronously)"""
     reward_batch_size: int = 64
     """labelled pairs per reward-model minibatch"""
     reward_learning_rate: float = 3e-4
@@ -245,12 +245,12 @@ class EnsembleLinear(nn.Module):
         self.weight = nn.Parameter(torch.empty(ensemble_size, in_features, out_features).uniform_(-bound, bound))
         self.bias = nn.Parameter(torch.empty(ensemble_size, 1, out_features).uniform_(-bound, bound))
 
-    def forward(self, x):  # (n, in) shared by all members, or (K, n, in) one batch per member
+    def forward(self, x):  # (n, in) shared by all members, then (K, n, out)
         return torch.matmul(x, self.weight) + self.bias
 
 
 class RewardEnsemble(nn.Module):
-    """K predictors r(o, a): 2 hidden layers of 64, leaky ReLU 0.01 (App. A.1), dropout."""
+    """K predictors r(o, a): 2 hidden layers of 64, leaky ReLU 0.01 (App. A.1), optional dropout."""
 
     def __init__(self, obs_dim: int, act_dim: int, ensemble_size: int, dropout: float):
         super().__init__()
@@ -265,17 +265,14 @@ class RewardEnsemble(nn.Module):
         self.register_buffer("reward_mean", torch.zeros(()))
         self.register_buffer("reward_std", torch.ones(()))
 
-    def member_rewards(self, obs, actions, per_member=False):
-        """Per-step reward of every member, (K, ...): inputs (..., D) are shared by all members; with per_member,
-        inputs (K, ..., D) give each member its own batch."""
+    def member_rewards(self, obs, actions):
+        """Per-step reward of every member: (..., D) -> (K, ...)."""
         x = torch.cat([obs, actions], -1)
-        lead = x.shape[1:-1] if per_member else x.shape[:-1]
-        flat = x.reshape(x.shape[0], -1, x.shape[-1]) if per_member else x.reshape(-1, x.shape[-1])
-        return self.net(flat).reshape(-1, *lead)
+        return self.net(x.reshape(-1, x.shape[-1])).reshape(-1, *x.shape[:-1])
 
-    def segment_returns(self, seg_obs, seg_actions, per_member=False):
+    def segment_returns(self, seg_obs, seg_actions):
         """Summed, undiscounted reward of each segment per member (Eq. 1): (..., L, D) -> (K, ...)."""
-        return self.member_rewards(seg_obs, seg_actions, per_member).sum(-1)
+        return self.member_rewards(seg_obs, seg_actions).sum(-1)
 
     def forward(self, obs, actions):
         """The reward given to PPO: members normalised on their own, averaged, normalised again (Sec. 2.2.3)."""
@@ -344,39 +341,35 @@ class PreferenceDB:
                 "true_returns": self.true_returns[:n], "counts": self.counts[:n]}  # fmt: skip
 
 
-def evaluate_reward_ensemble(reward_ensemble, db, label_noise, device):
-    """Per member: loss on its bootstrap (training) pairs and on its held-out pairs, and held-out accuracy."""
-    n = len(db)
-    reward_ensemble.eval()
-    with torch.no_grad():
-        returns = reward_ensemble.segment_returns(db.obs[:n].to(device), db.actions[:n].to(device))  # (K, n, 2)
-        mu = db.mu[:n].to(device)
-        loss = preference_loss(returns, mu, label_noise)
-        in_bag = db.counts[:n].T.to(device) > 0
-        held_out, decided = ~in_bag, (mu != 0.5)
-        correct = ((returns[..., 0] > returns[..., 1]).float() == mu).float()
-        train_loss = (loss * in_bag).sum(1) / in_bag.sum(1).clamp_min(1)
-        val_loss = (loss * held_out).sum(1) / held_out.sum(1).clamp_min(1)
-        val_accuracy = (correct * held_out * decided).sum(1) / (held_out * decided).sum(1).clamp_min(1)
-    return train_loss, val_loss, val_accuracy, held_out.any(1)
-
-
-def train_reward_ensemble(reward_ensemble, optimizer, db, l2_coef, epochs, batch_size, label_noise, device):
-    """Each epoch every member sees |D| pairs drawn from its bootstrap resample, all members in one pass."""
-    n = len(db)
-    weights = db.counts[:n].T  # (K, n)
+def train_reward_ensemble(reward_ensemble, optimizer, db, l2_coef, num_updates, batch_size, label_noise, device):
+    """Minibatches shared by all members in one pass. Each member weights a pair by its bootstrap count, so the
+    pairs it holds out (count 0) give its validation loss and accuracy at no extra cost; then L2 adapts (App. A).
+    Returns the new L2 coefficients and, per member, training loss, validation loss and validation accuracy."""
     reward_ensemble.train()
-    for _ in range(epochs):
-        order = torch.multinomial(weights, n, replacement=True)  # (K, n)
-        for start in range(0, n, batch_size):
-            idx = order[:, start : start + batch_size]
-            returns = reward_ensemble.segment_returns(db.obs[idx].to(device), db.actions[idx].to(device), True)
-            loss = preference_loss(returns, db.mu[idx].to(device), label_noise).mean(1)
-            optimizer.zero_grad()
-            (loss + l2_coef * reward_ensemble.l2_penalty()).sum().backward()
-            optimizer.step()
-    train_loss, val_loss, val_accuracy, has_val = evaluate_reward_ensemble(reward_ensemble, db, label_noise, device)
-    l2_coef = torch.where(has_val, adapt_l2(l2_coef, train_loss, val_loss), l2_coef)
+    sums = torch.zeros(6, len(l2_coef), device=device)  # over the round, per member: see `batch_sums`
+    for _ in range(num_updates):
+        idx = torch.randint(len(db), (batch_size,))
+        mu, counts = db.mu[idx].to(device), db.counts[idx].T.to(device)
+        returns = reward_ensemble.segment_returns(db.obs[idx].to(device), db.actions[idx].to(device))  # (K, B, 2)
+        loss = preference_loss(returns, mu, label_noise)  # (K, B)
+        train_loss = (loss * counts).sum(1) / counts.sum(1).clamp_min(1)
+        optimizer.zero_grad()
+        (train_loss + l2_coef * reward_ensemble.l2_penalty()).sum().backward()
+        optimizer.step()
+        with torch.no_grad():
+            held_out, decided = (counts == 0).float(), (mu != 0.5).float()
+            correct = ((returns[..., 0] > returns[..., 1]).float() == mu).float()
+            batch_sums = [
+                loss * counts,
+                counts,
+                loss * held_out,
+                held_out,
+                correct * held_out * decided,
+                held_out * decided,
+            ]
+            sums += torch.stack([x.sum(1) for x in batch_sums])
+    train_loss, val_loss, val_accuracy = (sums[i] / sums[i + 1].clamp_min(1) for i in (0, 2, 4))
+    l2_coef = torch.where(sums[3] > 0, adapt_l2(l2_coef, train_loss, val_loss), l2_coef)
     return l2_coef, train_loss, val_loss, val_accuracy
 
 
@@ -397,10 +390,6 @@ class SegmentPool:
         ends_inside = ends_before[L - 1 : num_steps] - ends_before[: num_steps - L + 1]
         starts = (ends_inside == 0).nonzero()  # (m, 2): step, env
         self.rollouts.append((raw_obs.cpu(), actions.cpu(), true_rewards.cpu(), starts.cpu()))
-
-    def all_steps(self):
-        obs, actions, _, _ = zip(*self.rollouts, strict=True)
-        return torch.cat(obs).flatten(0, 1), torch.cat(actions).flatten(0, 1)
 
     def sample_pairs(self, num_pairs: int):
         """Uniform over valid segments of the pool: obs (n, 2, L, D), actions (n, 2, L, A), true rewards (n, 2, L)."""
@@ -603,26 +592,28 @@ if __name__ == "__main__":
         if preferences:
             executed_actions = torch.max(torch.min(actions, action_high), action_low)
             pool.add(raw_obs, executed_actions, true_rewards, episode_ends)
-            rl_step = rl_iteration * args.batch_size
-            num_new = 0
             if rl_iteration >= 0:
-                num_new = (
-                    labels_wanted(rl_step, rl_total_steps, args.num_labels, args.initial_label_fraction,
-                                  args.label_schedule_horizon) - len(db)
+                wanted = labels_wanted(
+                    rl_iteration * args.batch_size, rl_total_steps, args.num_labels, args.initial_label_fraction,
+                    args.label_schedule_horizon,
                 )  # fmt: skip
-            if num_new > 0:
-                cand_obs, cand_actions, cand_rewards = pool.sample_pairs(num_new * args.candidate_multiplier)
-                picked = pick_queries(
-                    reward_ensemble, cand_obs.to(device), cand_actions.to(device), num_new, args.query_selection
-                )
-                true_segment_returns = cand_rewards[picked].sum(-1)
-                db.add(cand_obs[picked], cand_actions[picked], oracle_label(true_segment_returns), true_segment_returns)
-                l2_coef, train_loss, val_loss, val_accuracy = train_reward_ensemble(
-                    reward_ensemble, reward_optimizer, db, l2_coef,
-                    args.pretrain_epochs if rl_iteration == 0 else args.reward_epochs,
-                    args.reward_batch_size, args.label_noise, device,
-                )  # fmt: skip
-                reward_ensemble.fit_normalization(*(x.to(device) for x in pool.all_steps()))
+                num_new = wanted - len(db)
+                if num_new > 0:
+                    cand_obs, cand_actions, cand_rewards = pool.sample_pairs(num_new * args.candidate_multiplier)
+                    picked = pick_queries(
+                        reward_ensemble, cand_obs.to(device), cand_actions.to(device), num_new, args.query_selection
+                    )
+                    true_segment_returns = cand_rewards[picked].sum(-1)
+                    labels = oracle_label(true_segment_returns)
+                    db.add(cand_obs[picked], cand_actions[picked], labels, true_segment_returns)
+                # pre-training before RL: epochs over the initial labels; later a few updates per rollout
+                rounds = [math.ceil(len(db) / args.reward_batch_size)] * args.pretrain_epochs
+                for num_updates in rounds if rl_iteration == 0 else [args.reward_updates]:
+                    l2_coef, train_loss, val_loss, val_accuracy = train_reward_ensemble(
+                        reward_ensemble, reward_optimizer, db, l2_coef, num_updates, args.reward_batch_size,
+                        args.label_noise, device,
+                    )  # fmt: skip
+                reward_ensemble.fit_normalization(raw_obs, executed_actions)
                 writer.add_scalar("reward/labels", len(db), global_step)
                 writer.add_scalar("reward/train_loss", train_loss.mean().item(), global_step)
                 writer.add_scalar("reward/val_loss", val_loss.mean().item(), global_step)

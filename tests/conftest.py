@@ -1,0 +1,33 @@
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def run_script(tmp_path):
+    """Runs a script of the repo in a fresh folder with one thread, as a user would; returns the finished process."""
+
+    def run(script, *args, check=True, timeout=600):
+        env = dict(os.environ, OMP_NUM_THREADS="1", MUJOCO_GL="egl", PYTHONUNBUFFERED="1")
+        proc = subprocess.run(
+            [sys.executable, str(REPO / script), "--no-cuda", *args],
+            cwd=tmp_path, env=env, capture_output=True, text=True, timeout=timeout,
+        )  # fmt: skip
+        if check:
+            assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+        return proc
+
+    return run
+
+
+def scalars(run_dir: Path) -> dict[str, list[float]]:
+    """Every scalar a run logged to TensorBoard, by tag."""
+    events = EventAccumulator(str(run_dir))
+    events.Reload()
+    return {tag: [e.value for e in events.Scalars(tag)] for tag in events.Tags()["scalars"]}

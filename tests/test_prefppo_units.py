@@ -1,0 +1,184 @@
+"""Unit tests of the pieces of prefppo_continuous.py, each against a value known in advance."""
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from prefppo_continuous import (
+    Args,
+    FixedHorizon,
+    PreferenceDB,
+    RewardEnsemble,
+    SegmentPool,
+    adapt_l2,
+    check_args,
+    labels_wanted,
+    make_mujoco,
+    oracle_label,
+    pick_queries,
+    preference_loss,
+)
+
+
+def test_bradley_terry_loss_matches_hand_computation():
+    returns = torch.tensor([[1.0, 0.0], [1.0, 0.0], [0.0, 2.0]])
+    mu = torch.tensor([1.0, 0.0, 0.5])
+    p = 1 / (1 + math.exp(-1.0))  # P[first preferred] for returns (1, 0)
+    q = 1 / (1 + math.exp(2.0))  # for returns (0, 2)
+    expected_clean = [-math.log(p), -math.log(1 - p), -0.5 * math.log(q) - 0.5 * math.log(1 - q)]
+    assert preference_loss(returns, mu, 0.0).tolist() == pytest.approx(expected_clean, rel=1e-6)
+    noisy = lambda x: 0.9 * x + 0.05  # noqa: E731
+    expected_noisy = [
+        -math.log(noisy(p)),
+        -math.log(noisy(1 - p)),
+        -0.5 * math.log(noisy(q)) - 0.5 * math.log(noisy(1 - q)),
+    ]
+    assert preference_loss(returns, mu, 0.1).tolist() == pytest.approx(expected_noisy, rel=1e-6)
+    # by hand: -ln(0.9 * 0.7310586 + 0.05) = -ln(0.7079527)
+    assert preference_loss(returns, mu, 0.1)[0].item() == pytest.approx(0.345378, abs=1e-6)
+
+
+def test_noise_mixture_bounds_the_loss_of_a_confident_mistake():
+    returns = torch.tensor([[0.0, 100.0]])
+    mu = torch.tensor([1.0])
+    # P' = 0.9 P + 0.05 never falls below 0.05, so a confident mistake costs at most -ln 0.05 ...
+    assert preference_loss(returns, mu, 0.1).item() == pytest.approx(-math.log(0.05), rel=1e-4)
+    # ... while without the mixture it grows with the margin.
+    assert preference_loss(returns, mu, 0.0).item() == pytest.approx(100.0, rel=1e-4)
+
+
+def test_oracle_prefers_higher_true_return_and_ties_are_half():
+    true_returns = torch.tensor([[3.0, 1.0], [-2.0, 5.0], [4.0, 4.0]])
+    assert oracle_label(true_returns).tolist() == [1.0, 0.0, 0.5]
+
+
+def constructed_ensemble(slopes):
+    """Member k's reward is slopes[k] * obs[0] for positive obs, by setting the weights by hand."""
+    k = len(slopes)
+    ensemble = RewardEnsemble(obs_dim=1, act_dim=1, ensemble_size=k, dropout=0.0)
+    with torch.no_grad():
+        first, second, last = (layer for layer in ensemble.net if hasattr(layer, "weight"))
+        for layer in (first, second, last):
+            layer.weight.zero_(), layer.bias.zero_()
+        first.weight[:, 0, 0] = 1.0
+        second.weight[:, 0, 0] = 1.0
+        last.weight[:, 0, 0] = torch.tensor(slopes)
+    return ensemble
+
+
+def test_picker_returns_the_highest_variance_pairs():
+    # Members with slopes 1, -1 and 0 disagree more the larger the gap between the two segments' obs sums.
+    ensemble = constructed_ensemble([1.0, -1.0, 0.0])
+    num_pairs, length = 20, 5
+    gaps = torch.randperm(num_pairs).float() * 0.1
+    seg_obs = torch.ones(num_pairs, 2, length, 1)
+    seg_obs[:, 0] += gaps.view(-1, 1, 1) / length  # first segment's summed obs is larger by gap
+    seg_actions = torch.zeros(num_pairs, 2, length, 1)
+    picked = pick_queries(ensemble, seg_obs, seg_actions, 5, "disagreement")
+    assert set(picked.tolist()) == set(gaps.topk(5).indices.tolist())
+    assert pick_queries(ensemble, seg_obs, seg_actions, 5, "random").tolist() == [0, 1, 2, 3, 4]
+
+
+def test_adaptive_l2_moves_the_right_way():
+    l2 = torch.tensor([1e-3, 1e-3, 1e-3])
+    train = torch.tensor([1.0, 1.0, 1.0])
+    val = torch.tensor([2.0, 1.0, 1.3])  # overfitting, too regularised, in the band
+    new = adapt_l2(l2, train, val)
+    assert new[0] > 1e-3 and new[1] < 1e-3 and new[2] == pytest.approx(1e-3)
+
+
+def test_schedule_starts_at_a_quarter_and_spends_the_budget():
+    wanted = [labels_wanted(t, 1_000_000, 1400, 0.25, 2e6) for t in range(0, 1_000_001, 2048)]
+    assert wanted[0] == 350
+    assert labels_wanted(1_000_000, 1_000_000, 1400, 0.25, 2e6) == 1400
+    assert all(a <= b for a, b in zip(wanted, wanted[1:], strict=False))
+    # the rate decays: the first half of the run asks more labels than the second
+    half = labels_wanted(500_000, 1_000_000, 1400, 0.25, 2e6)
+    assert half - 350 > 1400 - half
+
+
+def test_bootstrap_holds_out_one_over_e():
+    db = PreferenceDB(20000, 2, 1, 1, 3)
+    db.add(torch.zeros(20000, 2, 2, 1), torch.zeros(20000, 2, 2, 1), torch.ones(20000), torch.zeros(20000, 2))
+    held_out = (db.counts == 0).float().mean(0)
+    assert held_out.tolist() == pytest.approx([math.exp(-1)] * 3, abs=0.015)
+    assert db.counts.mean().item() == pytest.approx(1.0, abs=0.02)  # |D| draws with replacement per member
+
+
+def test_reward_normalisation_gives_mean_zero_std_one():
+    ensemble = RewardEnsemble(obs_dim=3, act_dim=2, ensemble_size=3, dropout=0.1)
+    obs, actions = torch.randn(5000, 3) * 4 + 2, torch.rand(5000, 2)
+    ensemble.fit_normalization(obs, actions)
+    reward = ensemble(obs, actions)
+    assert reward.mean().item() == pytest.approx(0.0, abs=1e-4)
+    assert reward.std().item() == pytest.approx(1.0, abs=1e-4)
+
+
+def test_pool_segments_never_cross_an_episode_end():
+    num_steps, num_envs, length = 50, 2, 6
+    ends = torch.zeros(num_steps, num_envs)
+    ends[9, 0] = ends[30, 0] = ends[20, 1] = 1  # last steps of episodes
+    episode = torch.cat([torch.zeros(1, num_envs), ends.cumsum(0)[:-1]])  # episode index of each step
+    obs = torch.stack([torch.arange(num_steps).float().expand(num_envs, -1).T, episode], -1)  # (step, episode)
+    pool = SegmentPool(1, length)
+    pool.add(obs, torch.zeros(num_steps, num_envs, 1), torch.zeros(num_steps, num_envs), ends)
+    seg_obs, _, _ = pool.sample_pairs(500)
+    steps, episodes = seg_obs[..., 0], seg_obs[..., 1]
+    assert (episodes == episodes[..., :1]).all()  # one episode per segment
+    assert (steps[..., 1:] - steps[..., :-1] == 1).all()  # consecutive steps
+    assert steps.max() <= num_steps - 1
+
+
+def test_training_env_never_terminates_and_reports_the_standard_return():
+    actions = np.random.default_rng(0).uniform(-1, 1, (1000, 3))
+    env = FixedHorizon(make_mujoco("Hopper-v5", fixed_horizon=True), hide_termination=True)
+    env.reset(seed=3)
+    for t, action in enumerate(actions):
+        _, _, terminated, truncated, info = env.step(action)
+        assert not terminated
+        assert truncated == (t == 999)
+    fixed_info = info
+
+    standard = gym.make("Hopper-v5")
+    standard.reset(seed=3)
+    standard_return, length = 0.0, 0
+    for action in actions:
+        _, reward, terminated, truncated, _ = standard.step(action)
+        standard_return += reward
+        length += 1
+        if terminated or truncated:
+            break
+    assert length < 200  # a random Hopper falls early
+    assert fixed_info["standard_length"] == length
+    assert fixed_info["standard_return"] == pytest.approx(standard_return, rel=1e-9)
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--env-id", "CartPole-v1"], "continuous actions"),
+        (["--env-id", "Hoppper-v5"], "unknown env id"),
+        (["--num-labels", "0"], "--num-labels"),
+        (["--env-id", "Reacher-v5", "--segment-length", "60"], "--segment-length"),
+        (["--total-timesteps", "10000", "--num-labels", "1400"], "label budget too large"),
+        (["--total-timesteps", "100"], "less than one rollout"),
+    ],
+)
+def test_bad_input_gives_one_line_error(run_script, flags, message):
+    proc = run_script("prefppo_continuous.py", *flags, check=False, timeout=120)
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], proc.stderr
+
+
+def test_default_segment_length_follows_the_table():
+    args = Args(env_id="HalfCheetah-v5")
+    check_args(args)
+    assert args.segment_length == 30
+    args = Args(env_id="InvertedPendulum-v5")  # not in the table: 1.5 s of 0.04 s steps
+    check_args(args)
+    assert args.segment_length == 38
