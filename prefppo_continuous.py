@@ -283,7 +283,7 @@ class RewardEnsemble(nn.Module):
     def fit_normalization(self, obs, actions):
         """Sets every member, and their mean, to zero mean and unit std on the given steps."""
         self.eval()
-        members = self.member_rewards(obs, actions)
+        members = self.member_rewards(obs, actions).flatten(1)
         self.member_mean, self.member_std = members.mean(1), members.std(1).clamp_min(1e-8)
         self.reward_mean.zero_(), self.reward_std.fill_(1.0)
         reward = self(obs, actions)

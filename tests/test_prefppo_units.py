@@ -109,10 +109,11 @@ def test_bootstrap_holds_out_one_over_e():
 
 
 def test_reward_normalisation_gives_mean_zero_std_one():
-    ensemble = RewardEnsemble(obs_dim=3, act_dim=2, ensemble_size=3, dropout=0.1)
-    obs, actions = torch.randn(5000, 3) * 4 + 2, torch.rand(5000, 2)
+    ensemble = RewardEnsemble(obs_dim=3, act_dim=2, ensemble_size=3, dropout=0.0)
+    obs, actions = torch.randn(2500, 2, 3) * 4 + 2, torch.rand(2500, 2, 2)  # (steps, envs, features), as a rollout
     ensemble.fit_normalization(obs, actions)
     reward = ensemble(obs, actions)
+    assert reward.shape == (2500, 2)
     assert reward.mean().item() == pytest.approx(0.0, abs=1e-4)
     assert reward.std().item() == pytest.approx(1.0, abs=1e-4)
 

@@ -1,0 +1,162 @@
+"""Runs a grid of prefppo_continuous.py jobs side by side (one thread each), writes one CSV row per finished run and a
+plot of true return vs steps per configuration (mean and min-max over seeds).
+
+    python benchmark/run.py --envs Hopper-v5 HalfCheetah-v5 --configs env pref1400 pref700 --seeds 1 2 3 --jobs 2
+    python benchmark/run.py --plot-only            # redraw the plots from the CSV and the runs' TensorBoard logs
+
+A run already in the CSV is not run again, so the same command resumes an interrupted grid.
+"""
+
+import csv
+import os
+import shlex
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import tyro
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+REPO = Path(__file__).resolve().parents[1]
+HERE = REPO / "benchmark"
+CONFIGS = {
+    "env": ["--reward-source", "env"],
+    "pref1400": ["--num-labels", "1400"],
+    "pref700": ["--num-labels", "700"],
+    "pref350": ["--num-labels", "350"],
+}
+FIELDS = ["env_id", "config", "seed", "total_timesteps", "final_return_last10", "eval_return_mean", "eval_return_std",
+          "sps", "wall_time_s", "labels_used", "reward_val_accuracy", "true_reward_correlation", "command"]  # fmt: skip
+
+
+@dataclass
+class Args:
+    envs: list[str] = field(default_factory=lambda: ["Hopper-v5", "HalfCheetah-v5"])
+    """environment ids"""
+    configs: list[str] = field(default_factory=lambda: ["env", "pref1400", "pref700"])
+    """configurations, from CONFIGS"""
+    seeds: list[int] = field(default_factory=lambda: [1, 2, 3])
+    """seeds"""
+    jobs: int = 2
+    """runs side by side, each with one thread (one per core)"""
+    total_timesteps: int = 1_000_000
+    """steps per run"""
+    csv: Path = HERE / "results.csv"
+    """where the rows go"""
+    work: Path = HERE / "work"
+    """one folder per run: its log and TensorBoard events"""
+    plot_only: bool = False
+    """redraw the plots from what is there, run nothing"""
+
+
+def scalars(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
+    events = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    events.Reload()
+    return {tag: [(e.step, e.value) for e in events.Scalars(tag)] for tag in events.Tags()["scalars"]}
+
+
+def events_dir(folder: Path) -> Path:
+    return next((folder / "runs").iterdir())
+
+
+def last(series, default=float("nan")):
+    return series[-1][1] if series else default
+
+
+def run_one(args: Args, env_id: str, config: str, seed: int) -> dict:
+    folder = args.work / f"{env_id}__{config}__{seed}"
+    folder.mkdir(parents=True, exist_ok=True)
+    command = [sys.executable, str(REPO / "prefppo_continuous.py"), "--env-id", env_id, "--seed", str(seed),
+               "--total-timesteps", str(args.total_timesteps), "--no-cuda", *CONFIGS[config]]  # fmt: skip
+    start = time.time()
+    with open(folder / "log.txt", "w") as log:
+        proc = subprocess.run(command, cwd=folder, stdout=log, stderr=subprocess.STDOUT,
+                              env=dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1"))  # fmt: skip
+    wall = time.time() - start
+    if proc.returncode != 0:
+        print(f"FAILED {folder} (see log.txt)", flush=True)
+        return {}
+    logged = scalars(events_dir(folder))
+    episode_returns = [v for _, v in logged.get("charts/episodic_return", [])]
+    eval_returns = [v for _, v in logged.get("eval/episodic_return", [])]
+    row = {
+        "env_id": env_id, "config": config, "seed": seed, "total_timesteps": args.total_timesteps,
+        "final_return_last10": np.mean(episode_returns[-10:]), "eval_return_mean": np.mean(eval_returns),
+        "eval_return_std": np.std(eval_returns), "sps": last(logged.get("charts/SPS", [])), "wall_time_s": round(wall),
+        "labels_used": int(last(logged.get("reward/labels", []), 0)),
+        "reward_val_accuracy": last(logged.get("reward/val_accuracy", [])),
+        "true_reward_correlation": last(logged.get("reward/true_reward_correlation", [])),
+        "command": shlex.join(["python", "prefppo_continuous.py", *command[2:]]),
+    }  # fmt: skip
+    print(f"done {env_id} {config} seed={seed}: last10={row['final_return_last10']:.0f} "
+          f"eval={row['eval_return_mean']:.0f} sps={row['sps']:.0f}", flush=True)  # fmt: skip
+    return row
+
+
+def read_rows(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def append_row(path: Path, row: dict):
+    new = not path.exists()
+    with open(path, "a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=FIELDS)
+        if new:
+            writer.writeheader()
+        writer.writerow({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in row.items()})
+
+
+def smoothed(steps, values, at, width):
+    """Mean return of the episodes that ended in the `width` steps up to `at` (nan where none did)."""
+    window = (steps > at - width) & (steps <= at)
+    return values[window].mean() if window.any() else np.nan
+
+
+def plot(args: Args):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = read_rows(args.csv)
+    for env_id in sorted({r["env_id"] for r in rows}):
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for config in CONFIGS:
+            curves = []
+            for r in rows:
+                if r["env_id"] != env_id or r["config"] != config:
+                    continue
+                series = scalars(events_dir(args.work / f"{env_id}__{config}__{r['seed']}"))["charts/episodic_return"]
+                steps, values = np.array(series).T
+                grid = np.linspace(0, int(r["total_timesteps"]), 101)
+                curves.append([smoothed(steps, values, g, 0.05 * grid[-1]) for g in grid])
+            if not curves:
+                continue
+            curves = np.array(curves)
+            ax.plot(grid, np.nanmean(curves, 0), label=f"{config} ({len(curves)} seeds)")
+            ax.fill_between(grid, np.nanmin(curves, 0), np.nanmax(curves, 0), alpha=0.2)
+        ax.set(title=env_id, xlabel="environment steps", ylabel="true episodic return (standard env)")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(HERE / f"{env_id}.png", dpi=100)
+        print(f"wrote {HERE / f'{env_id}.png'}")
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    if not args.plot_only:
+        done = {(r["env_id"], r["config"], int(r["seed"])) for r in read_rows(args.csv)}
+        grid = [(s, c, e) for s in args.seeds for e in args.envs for c in args.configs if (e, c, s) not in done]
+        with ThreadPoolExecutor(args.jobs) as pool:
+            futures = [pool.submit(run_one, args, env_id, config, seed) for seed, config, env_id in grid]
+            for future in as_completed(futures):
+                if row := future.result():
+                    append_row(args.csv, row)
+    plot(args)

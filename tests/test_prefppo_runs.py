@@ -1,0 +1,116 @@
+"""Smoke runs of prefppo_continuous.py on real MuJoCo envs, and a short test that reward learning works."""
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from conftest import scalars
+
+from prefppo_continuous import (
+    FixedHorizon,
+    PreferenceDB,
+    RewardEnsemble,
+    SegmentPool,
+    make_mujoco,
+    oracle_label,
+    train_reward_ensemble,
+)
+
+TINY = ["--total-timesteps", "3072", "--num-steps", "512", "--num-minibatches", "4", "--update-epochs", "2",
+        "--eval-episodes", "1"]  # fmt: skip
+
+
+@pytest.mark.parametrize("env_id", ["Hopper-v5", "HalfCheetah-v5"])
+def test_preference_run_logs_and_saves(run_script, tmp_path, env_id):
+    run_script("prefppo_continuous.py", "--env-id", env_id, *TINY, "--num-labels", "12", "--pretrain-epochs", "5",
+               "--save-model")  # fmt: skip
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    logged = scalars(run_dir)
+    for tag in ["charts/episodic_return", "charts/learned_return", "charts/SPS", "reward/labels", "reward/train_loss",
+                "reward/val_loss", "reward/val_accuracy", "reward/l2_coef", "reward/true_reward_correlation",
+                "eval/episodic_return", "losses/value_loss"]:  # fmt: skip
+        assert tag in logged, tag
+    assert logged["reward/labels"][-1] == 12  # the whole budget, spent by the end
+    assert logged["reward/labels"][0] == 3  # 25% before RL starts
+    checkpoint = torch.load(next(run_dir.glob("*.cleanrl_model")), weights_only=False)
+    assert checkpoint["preferences"]["mu"].shape == (12,)
+    segment_length = {"Hopper-v5": 60, "HalfCheetah-v5": 30}[env_id]
+    obs_dim = gym.make(env_id).observation_space.shape[0]
+    assert checkpoint["preferences"]["obs"].shape == (12, 2, segment_length, obs_dim)
+    assert set(checkpoint["preferences"]["mu"].tolist()) <= {0.0, 0.5, 1.0}
+    assert "agent" in checkpoint and "reward_ensemble" in checkpoint
+
+
+@pytest.mark.parametrize("env_id", ["Hopper-v5", "HalfCheetah-v5"])
+def test_true_reward_baseline_run(run_script, tmp_path, env_id):
+    proc = run_script("prefppo_continuous.py", "--env-id", env_id, "--reward-source", "env", *TINY)
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    logged = scalars(run_dir)
+    assert "charts/episodic_return" in logged and "eval/episodic_return" in logged
+    assert not any(tag.startswith("reward/") for tag in logged)
+    assert "SPS=" in proc.stdout
+
+
+def test_every_ablation_flag_runs(run_script):
+    run_script("prefppo_continuous.py", "--env-id", "HalfCheetah-v5", *TINY, "--num-labels", "10",
+               "--pretrain-epochs", "2", "--ensemble-size", "1", "--reward-dropout", "0", "--reward-l2", "0",
+               "--label-noise", "0", "--query-selection", "random", "--segment-length", "1")  # fmt: skip
+
+
+def test_same_seed_same_run_on_cpu(run_script, tmp_path):
+    flags = ["--env-id", "HalfCheetah-v5", *TINY, "--num-labels", "10", "--pretrain-epochs", "3", "--save-model",
+             "--reward-dropout", "0.1"]  # fmt: skip
+    weights = []
+    for name in ["a", "b"]:
+        run_script("prefppo_continuous.py", *flags, "--exp-name", name)
+        checkpoint = torch.load(next((tmp_path / "runs").glob(f"*{name}*/*.cleanrl_model")), weights_only=False)
+        weights.append(checkpoint)
+    for key, value in weights[0]["agent"].items():
+        assert torch.equal(value, weights[1]["agent"][key]), key
+    assert torch.equal(weights[0]["preferences"]["mu"], weights[1]["preferences"]["mu"])
+
+
+def test_reward_model_learns_from_oracle_labels():
+    """Oracle labels on random HalfCheetah rollouts: the ensemble reaches 85% accuracy on fresh pairs."""
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    env = FixedHorizon(make_mujoco("HalfCheetah-v5", fixed_horizon=True), hide_termination=True)
+    obs_dim, act_dim, length = env.observation_space.shape[0], env.action_space.shape[0], 30
+    pool = SegmentPool(10, length)
+    obs, _ = env.reset(seed=0)
+    for _ in range(10):
+        rollout = {"obs": [], "actions": [], "rewards": [], "ends": []}
+        for _ in range(2048):
+            action = rng.uniform(-1, 1, act_dim)
+            rollout["obs"].append(obs), rollout["actions"].append(action)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            rollout["rewards"].append(reward), rollout["ends"].append(terminated or truncated)
+            if terminated or truncated:
+                obs, _ = env.reset()
+        pool.add(*(torch.tensor(np.array(v), dtype=torch.float32).unsqueeze(1) for v in rollout.values()))
+
+    num_labels = 300
+    ensemble = RewardEnsemble(obs_dim, act_dim, ensemble_size=3, dropout=0.0)
+    optimizer = torch.optim.Adam(ensemble.parameters(), lr=3e-4)
+    l2_coef = torch.full((3,), 1e-3)
+    db = PreferenceDB(num_labels, length, obs_dim, act_dim, 3)
+    seg_obs, seg_actions, seg_rewards = pool.sample_pairs(num_labels)
+    db.add(seg_obs, seg_actions, oracle_label(seg_rewards.sum(-1)), seg_rewards.sum(-1))
+    val_accuracies = []
+    for _ in range(100):
+        l2_coef, _, _, val_accuracy = train_reward_ensemble(
+            ensemble, optimizer, db, l2_coef, math.ceil(num_labels / 64), 64, 0.1, "cpu"
+        )
+        val_accuracies.append(val_accuracy.mean().item())
+
+    seg_obs, seg_actions, seg_rewards = pool.sample_pairs(1000)
+    mu = oracle_label(seg_rewards.sum(-1))
+    ensemble.eval()
+    with torch.no_grad():
+        predicted = ensemble.segment_returns(seg_obs, seg_actions).mean(0)
+    decided = mu != 0.5
+    accuracy = ((predicted[:, 0] > predicted[:, 1]).float() == mu)[decided].float().mean().item()
+    assert accuracy >= 0.85, accuracy
+    assert np.mean(val_accuracies[-10:]) > np.mean(val_accuracies[:3])  # the held-out accuracy it logs improves too
