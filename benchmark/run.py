@@ -10,9 +10,9 @@ A run already in the CSV is not run again, so the same command resumes an interr
 import csv
 import os
 import shlex
+import shutil
 import subprocess
 import sys
-import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,6 +59,14 @@ def scalars(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
     return {tag: [(e.step, e.value) for e in events.Scalars(tag)] for tag in events.Tags()["scalars"]}
 
 
+def wall_time(run_dir: Path) -> float:
+    """Seconds from the run's first logged scalar to its last."""
+    events = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    events.Reload()
+    times = [e.wall_time for tag in events.Tags()["scalars"] for e in events.Scalars(tag)]
+    return max(times) - min(times)
+
+
 def events_dir(folder: Path) -> Path:
     return next((folder / "runs").iterdir())
 
@@ -72,21 +80,24 @@ def run_one(args: Args, env_id: str, config: str, seed: int) -> dict:
     folder.mkdir(parents=True, exist_ok=True)
     command = [sys.executable, str(REPO / "prefppo_continuous.py"), "--env-id", env_id, "--seed", str(seed),
                "--total-timesteps", str(args.total_timesteps), "--no-cuda", *CONFIGS[config]]  # fmt: skip
-    start = time.time()
-    with open(folder / "log.txt", "w") as log:
-        proc = subprocess.run(command, cwd=folder, stdout=log, stderr=subprocess.STDOUT,
-                              env=dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1"))  # fmt: skip
-    wall = time.time() - start
-    if proc.returncode != 0:
-        print(f"FAILED {folder} (see log.txt)", flush=True)
-        return {}
+    # a run that finished while no runner watched it is only collected
+    finished = (folder / "log.txt").exists() and "eval: true return" in (folder / "log.txt").read_text()
+    if not finished:
+        shutil.rmtree(folder / "runs", ignore_errors=True)
+        with open(folder / "log.txt", "w") as log:
+            proc = subprocess.run(command, cwd=folder, stdout=log, stderr=subprocess.STDOUT,
+                                  env=dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1"))  # fmt: skip
+        if proc.returncode != 0:
+            print(f"FAILED {folder} (see log.txt)", flush=True)
+            return {}
     logged = scalars(events_dir(folder))
     episode_returns = [v for _, v in logged.get("charts/episodic_return", [])]
     eval_returns = [v for _, v in logged.get("eval/episodic_return", [])]
     row = {
         "env_id": env_id, "config": config, "seed": seed, "total_timesteps": args.total_timesteps,
         "final_return_last10": np.mean(episode_returns[-10:]), "eval_return_mean": np.mean(eval_returns),
-        "eval_return_std": np.std(eval_returns), "sps": last(logged.get("charts/SPS", [])), "wall_time_s": round(wall),
+        "eval_return_std": np.std(eval_returns), "sps": last(logged.get("charts/SPS", [])),
+        "wall_time_s": round(wall_time(events_dir(folder))),
         "labels_used": int(last(logged.get("reward/labels", []), 0)),
         "reward_val_accuracy": last(logged.get("reward/val_accuracy", [])),
         "true_reward_correlation": last(logged.get("reward/true_reward_correlation", [])),
