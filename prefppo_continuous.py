@@ -80,6 +80,8 @@ class Args:
     # Preference learning arguments (Sec. 2.2 and App. A.1 of the paper)
     reward_source: Literal["pref", "env"] = "pref"
     """`pref`: PPO on the reward learned from preferences; `env`: plain PPO on the env's true reward (the baseline)"""
+    fixed_horizon: bool | None = None
+    """train on fixed-horizon episodes, no termination (App. A); default: on for `pref`, off for `env`"""
     num_labels: int = 1400
     """the label budget: preference queries answered over the whole run"""
     segment_length: int | None = None
@@ -146,6 +148,8 @@ def check_args(args: Args) -> None:
     args.batch_size = args.num_envs * args.num_steps
     args.minibatch_size = args.batch_size // args.num_minibatches
     args.num_iterations = args.total_timesteps // args.batch_size
+    if args.fixed_horizon is None:
+        args.fixed_horizon = args.reward_source == "pref"
     if args.num_iterations < 1:
         fail(f"--total-timesteps {args.total_timesteps} is less than one rollout ({args.batch_size} steps)")
     if args.reward_source == "env":
@@ -516,10 +520,10 @@ if __name__ == "__main__":
     torch.backends.cudnn.deterministic = args.torch_deterministic
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
-    # env setup: fixed-horizon episodes for preference learning (App. A), the standard env for the baseline.
+    # env setup: fixed-horizon episodes for preference learning (App. A), by default the standard env for the baseline.
     # SAME_STEP autoreset keeps every stored step a real transition (gymnasium 1.x defaults to NEXT_STEP).
     envs = gym.vector.SyncVectorEnv(
-        [make_env(args.env_id, i, args.capture_video, run_name, preferences) for i in range(args.num_envs)],
+        [make_env(args.env_id, i, args.capture_video, run_name, args.fixed_horizon) for i in range(args.num_envs)],
         autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
     )
     obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]

@@ -13,6 +13,7 @@ import shlex
 import shutil
 import subprocess
 import sys
+import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,6 +26,7 @@ REPO = Path(__file__).resolve().parents[1]
 HERE = REPO / "benchmark"
 CONFIGS = {
     "env": ["--reward-source", "env"],
+    "env-fixed": ["--reward-source", "env", "--fixed-horizon", "True"],  # true reward, no termination: the paper's envs
     "pref1400": ["--num-labels", "1400"],
     "pref700": ["--num-labels", "700"],
     "pref350": ["--num-labels", "350"],
@@ -82,6 +84,9 @@ def run_one(args: Args, env_id: str, config: str, seed: int) -> dict:
                "--total-timesteps", str(args.total_timesteps), "--no-cuda", *CONFIGS[config]]  # fmt: skip
     # a run that finished while no runner watched it is only collected
     finished = (folder / "log.txt").exists() and "eval: true return" in (folder / "log.txt").read_text()
+    if not finished and (folder / "log.txt").exists() and time.time() - (folder / "log.txt").stat().st_mtime < 300:
+        print(f"skipped {folder}: its log changed in the last 5 minutes, another process is running it", flush=True)
+        return {}
     if not finished:
         shutil.rmtree(folder / "runs", ignore_errors=True)
         with open(folder / "log.txt", "w") as log:
@@ -160,6 +165,33 @@ def plot(args: Args):
         print(f"wrote {HERE / f'{env_id}.png'}")
 
 
+def table(args: Args):
+    """Markdown table of the CSV: mean ± std over seeds, and each configuration's ratio to `env` (PPO, true reward)."""
+    rows = read_rows(args.csv)
+    groups = {}
+    for r in rows:
+        groups.setdefault((r["env_id"], r["config"]), []).append(r)
+
+    def mean(env_id, config, key):
+        return np.mean([float(r[key]) for r in groups.get((env_id, config), [])] or [np.nan])
+
+    header = ["env", "config", "seeds", "return, last 10 episodes", "eval return (10 ep.)", "ratio to PPO", "SPS",
+              "SPS ratio", "labels", "val. accuracy", "reward corr."]  # fmt: skip
+    lines = ["| " + " | ".join(header) + " |", "|---" * len(header) + "|"]
+    for (env_id, config), group in sorted(groups.items()):
+        values = {k: np.array([float(r[k]) for r in group]) for k in FIELDS[4:12]}
+        ret, ev = values["final_return_last10"], values["eval_return_mean"]
+        lines.append(
+            f"| {env_id} | {config} | {len(group)} | {ret.mean():.0f} ± {ret.std():.0f} "
+            f"| {ev.mean():.0f} ± {ev.std():.0f} "
+            f"| {ret.mean() / mean(env_id, 'env', 'final_return_last10'):.2f} | {values['sps'].mean():.0f} "
+            f"| {values['sps'].mean() / mean(env_id, 'env', 'sps'):.2f} | {values['labels_used'].mean():.0f} "
+            f"| {values['reward_val_accuracy'].mean():.2f} | {values['true_reward_correlation'].mean():.2f} |"
+        )
+    (HERE / "results.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
     if not args.plot_only:
@@ -171,3 +203,4 @@ if __name__ == "__main__":
                 if row := future.result():
                     append_row(args.csv, row)
     plot(args)
+    table(args)
