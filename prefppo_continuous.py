@@ -192,10 +192,12 @@ class FixedHorizon(gym.Wrapper):
 
     def reset(self, **kwargs):
         self.standard_return, self.standard_length, self.standard_done = 0.0, 0, False
+        self.training_return = 0.0
         return self.env.reset(**kwargs)
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
+        self.training_return += float(reward)
         if not self.standard_done:
             self.standard_return += float(reward)
             self.standard_length += 1
@@ -205,6 +207,7 @@ class FixedHorizon(gym.Wrapper):
             terminated = False
         if terminated or truncated:
             info["standard_return"], info["standard_length"] = self.standard_return, self.standard_length
+            info["training_return"] = self.training_return  # the true return of the episode the learner saw
         return obs, reward, terminated, truncated, info
 
 
@@ -591,6 +594,7 @@ if __name__ == "__main__":
                 print(f"global_step={global_step}, episodic_return={final_info['standard_return'][i]:.1f}")
                 writer.add_scalar("charts/episodic_return", final_info["standard_return"][i], global_step)
                 writer.add_scalar("charts/episodic_length", final_info["standard_length"][i], global_step)
+                writer.add_scalar("charts/training_return", final_info["training_return"][i], global_step)
 
         # PREFERENCES: ask the teacher for the labels the schedule wants now, refit the reward, relabel the rollout
         if preferences:

@@ -28,7 +28,8 @@ def test_preference_run_logs_and_saves(run_script, tmp_path, env_id):
                "--save-model")  # fmt: skip
     (run_dir,) = (tmp_path / "runs").iterdir()
     logged = scalars(run_dir)
-    for tag in ["charts/episodic_return", "charts/learned_return", "charts/SPS", "reward/labels", "reward/train_loss",
+    for tag in ["charts/episodic_return", "charts/training_return", "charts/learned_return", "charts/SPS",
+                "reward/labels", "reward/train_loss",
                 "reward/val_loss", "reward/val_accuracy", "reward/l2_coef", "reward/true_reward_correlation",
                 "eval/episodic_return", "losses/value_loss"]:  # fmt: skip
         assert tag in logged, tag

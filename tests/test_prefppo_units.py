@@ -137,8 +137,10 @@ def test_training_env_never_terminates_and_reports_the_standard_return():
     actions = np.random.default_rng(0).uniform(-1, 1, (1000, 3))
     env = FixedHorizon(make_mujoco("Hopper-v5", fixed_horizon=True), hide_termination=True)
     env.reset(seed=3)
+    fixed_return = 0.0
     for t, action in enumerate(actions):
-        _, _, terminated, truncated, info = env.step(action)
+        _, reward, terminated, truncated, info = env.step(action)
+        fixed_return += reward
         assert not terminated
         assert truncated == (t == 999)
     fixed_info = info
@@ -155,6 +157,7 @@ def test_training_env_never_terminates_and_reports_the_standard_return():
     assert length < 200  # a random Hopper falls early
     assert fixed_info["standard_length"] == length
     assert fixed_info["standard_return"] == pytest.approx(standard_return, rel=1e-9)
+    assert fixed_info["training_return"] == pytest.approx(fixed_return, rel=1e-9)
 
 
 @pytest.mark.parametrize(

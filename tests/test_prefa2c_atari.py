@@ -1,0 +1,246 @@
+"""Tests of prefa2c_atari.py on real ALE games: what the agent and the reward model see, the pool, the schedule,
+the oracle, smoke runs of both reward sources and the one-line errors."""
+
+import os
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from conftest import REPO, scalars
+
+from prefa2c_atari import (
+    SCORE_ROWS,
+    Agent,
+    Args,
+    PreferenceDB,
+    RewardEnsemble,
+    SegmentPool,
+    labels_wanted,
+    make_env,
+    oracle_end_penalty,
+    oracle_label,
+    oracle_returns,
+    stack_frames,
+)
+
+GAMES = {"pong": "Pong", "breakout": "Breakout", "beam_rider": "BeamRider", "enduro": "Enduro",
+         "seaquest": "Seaquest", "qbert": "Qbert", "space_invaders": "SpaceInvaders"}  # fmt: skip
+
+
+def vector_env(env_id, num_envs, hide_episode_ends, seed=0):
+    envs = gym.vector.SyncVectorEnv(
+        [make_env(env_id, i, False, "test", hide_episode_ends) for i in range(num_envs)],
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    )
+    obs, _ = envs.reset(seed=seed)
+    envs.action_space.seed(seed)
+    return envs, obs
+
+
+def play(envs, obs, num_steps):
+    """Random play as the script's rollout loop sees it: stacks before each step, rewards, dones, game ends."""
+    stacks, rewards, dones, ends, lives = [], [], [], [], []
+    for _ in range(num_steps):
+        stacks.append(obs)
+        obs, reward, terminated, truncated, infos = envs.step(envs.action_space.sample())
+        final_info = infos.get("final_info", infos)
+        rewards.append(reward), dones.append(terminated | truncated), lives.append(infos["lives"])
+        ends.append(final_info.get("_episode", np.zeros(envs.num_envs, dtype=bool)))
+    return obs, *(np.array(x) for x in (stacks, rewards, dones, ends, lives))
+
+
+@pytest.mark.parametrize("game", list(SCORE_ROWS))
+def test_score_rows_are_blanked_and_nothing_else(game):
+    env_id = f"{GAMES[game]}NoFrameskip-v4"
+    start, stop = SCORE_ROWS[game]
+    plain = gym.wrappers.AtariPreprocessing(gym.make(env_id, frameskip=1), noop_max=30, frame_skip=4)
+    blanked = make_env(env_id, 1, False, "test", hide_episode_ends=False)()
+    raw, _ = plain.reset(seed=3)
+    obs, _ = blanked.reset(seed=3)
+    rng = np.random.default_rng(0)
+    score_area_lit = False
+    for _ in range(100):
+        frame = obs[-1]
+        assert (frame[start:stop] == 0).all()
+        assert np.array_equal(frame[:start], raw[:start]) and np.array_equal(frame[stop:], raw[stop:])
+        score_area_lit |= raw[start:stop].any()
+        if game == "pong":
+            assert raw[1:9, 12:26].any() and raw[1:9, 62:67].any()  # both players' score digits
+        action = rng.integers(plain.action_space.n)
+        raw, _, terminated, truncated, _ = plain.step(action)
+        obs, *_ = blanked.step(action)
+        if terminated or truncated:
+            break
+    assert score_area_lit  # there was something to blank
+
+
+def test_no_life_loss_or_game_over_reaches_the_learner_in_preference_mode():
+    envs, obs = vector_env("BreakoutNoFrameskip-v4", 2, hide_episode_ends=True)
+    _, stacks, _, dones, ends, lives = play(envs, obs, 600)
+    assert not dones.any()
+    assert ends.sum() >= 2  # games did end, and were reset ...
+    assert (np.diff(lives, axis=0) < 0).sum() >= 8  # ... after lives were lost
+    for step, env in zip(*np.nonzero(ends[:-1]), strict=True):
+        fresh = stacks[step + 1, env]
+        assert (fresh == fresh[:1]).all()  # a new game's first stack: its first frame, 4 times
+        assert lives[step + 1, env] == 5
+
+    # the baseline does see game overs, but still no life loss
+    envs, obs = vector_env("BreakoutNoFrameskip-v4", 2, hide_episode_ends=False)
+    _, _, _, dones, ends, lives = play(envs, obs, 600)
+    assert dones.any() and np.array_equal(dones, ends)
+    life_lost = np.diff(np.concatenate([np.full((1, 2), 5), lives]), axis=0) < 0
+    assert (life_lost & ~dones).sum() >= 4
+
+
+def test_network_shapes():
+    ensemble = RewardEnsemble(ensemble_size=3, dropout=0.5)
+    obs = torch.randint(0, 256, (5, 2, 4, 84, 84), dtype=torch.uint8)
+    assert ensemble.member_rewards(obs).shape == (3, 5, 2)
+    assert ensemble.segment_returns(torch.randint(0, 256, (6, 2, 28, 84, 84), dtype=torch.uint8)).shape == (3, 6, 2)
+    ensemble.eval()
+    assert ensemble(obs).shape == (5, 2)
+    convs = [layer for layer in ensemble.members[0] if isinstance(layer, torch.nn.Conv2d)]
+    assert [(c.kernel_size[0], c.stride[0], c.out_channels) for c in convs] == [(7, 3, 16), (5, 2, 16), (3, 1, 16),
+                                                                                (3, 1, 16)]  # fmt: skip
+    assert sum(isinstance(layer, torch.nn.BatchNorm2d) for layer in ensemble.members[0]) == 4
+    assert [layer.p for layer in ensemble.members[0] if isinstance(layer, torch.nn.Dropout)] == [0.5] * 4
+    assert ensemble.members[0][:16](obs[0].float()).shape == (2, 16, 7, 7)
+    assert ensemble.l2_penalty().shape == (3,)
+
+    envs, obs = vector_env("SeaquestNoFrameskip-v4", 2, hide_episode_ends=True)
+    agent = Agent(envs)
+    action, logprob, entropy, value = agent.get_action_and_value(torch.tensor(obs))
+    assert agent.actor(agent.network(torch.tensor(obs) / 255.0)).shape == (2, 18)
+    assert action.shape == logprob.shape == entropy.shape == (2,) and value.shape == (2, 1)
+
+
+def test_pool_rebuilds_the_stacks_never_crosses_a_game_end_and_keeps_its_memory_bound():
+    envs, obs = vector_env("BreakoutNoFrameskip-v4", 2, hide_episode_ends=True, seed=1)
+    length, pool_size = 25, 400  # 200 steps per env, fewer than played
+    pool = SegmentPool(pool_size, 2, length)
+    nbytes = pool.nbytes
+    assert nbytes <= pool_size * SegmentPool.BYTES_PER_STEP
+    stacks, ends = [], []
+    for _ in range(120):
+        obs, rollout, rewards, _, rollout_ends, _ = play(envs, obs, 5)
+        pool.add(torch.tensor(rollout), torch.tensor(rewards), torch.tensor(rollout_ends))
+        stacks.append(rollout), ends.append(rollout_ends)
+        assert pool.nbytes == nbytes
+    stacks, ends = np.concatenate(stacks), np.concatenate(ends)
+    assert ends[-pool.capacity :].sum() >= 1  # the kept steps hold a game end
+
+    starts = pool.sample_pairs(300).view(-1, 2)
+    frames, _, seg_ends = pool.segments(starts)
+    assert (starts[:, 0] >= len(stacks) - pool.capacity).all()
+    assert not seg_ends[:, :-1].any()  # a game may end on a segment's last step only
+    rebuilt = stack_frames(frames)
+    for (step, env), segment in zip(starts.tolist(), rebuilt, strict=True):
+        assert np.array_equal(segment.numpy(), stacks[step : step + length, env])
+    # segments that start on a new game's first steps, whose stacks repeat that game's first frame, were drawn too
+    assert any(ends[step - 3 : step, env].any() for step, env in starts.tolist() if step >= 3)
+
+    help_text = subprocess.run([sys.executable, str(REPO / "prefa2c_atari.py"), "--help"], capture_output=True,
+                               text=True, env=dict(os.environ, COLUMNS="400"), check=True).stdout  # fmt: skip
+    assert SegmentPool.BYTES_PER_STEP == 7062 and "7,062 bytes" in help_text
+    assert round(Args.pool_size * SegmentPool.BYTES_PER_STEP / 2**20) == 168 and "168 MiB" in help_text
+    db_bytes = Args.label_buffer_size * 2 * (Args.segment_length + 3) * 84 * 84
+    assert round(db_bytes / 2**30, 1) == 1.1 and "1.1 GiB" in help_text
+
+
+def test_schedule_and_the_kept_labels():
+    args = Args()
+    assert (args.num_labels, args.initial_labels, args.label_buffer_size, args.label_schedule_horizon) == (
+        3300, 500, 3000, 5e6)  # fmt: skip
+    assert (args.segment_length, args.pretrain_epochs, args.reward_std, args.num_envs, args.num_steps) == (
+        25, 200, 0.05, 16, 5)  # fmt: skip
+    total = 50_000_000
+    wanted = [labels_wanted(t, total, 3300, 500, 5e6) for t in range(0, total + 1, 100_000)]
+    assert wanted[0] == 500 and wanted[-1] == 3300
+    assert all(a <= b for a, b in zip(wanted, wanted[1:], strict=False))
+    # the rate follows 5e6 / (T + 5e6): by T = 5e6, ln 2 / ln 11 of the later labels are asked
+    assert labels_wanted(5_000_000, total, 3300, 500, 5e6) == 500 + int(2800 * np.log(2) / np.log(11))
+
+    db = PreferenceDB(3000, 1, 3)
+    for first in range(0, 3300, 150):
+        ids = torch.arange(first, first + 150).float()
+        db.add(torch.zeros(150, 2, 4, 84, 84, dtype=torch.uint8), torch.ones(150), torch.stack([ids, ids], 1))
+    assert len(db) == 3000 and db.num_added == 3300
+    assert db.state_dict()["true_returns"][:, 0].tolist() == list(range(300, 3300))  # the last 3000, oldest first
+    assert (db.counts.sum(0) > 0).all()
+
+
+@pytest.mark.parametrize("game, penalised", [("Breakout", True), ("Pong", False)])
+def test_oracle_penalises_game_ends_except_in_pong(game, penalised):
+    env_id = f"{game}NoFrameskip-v4"
+    penalty = oracle_end_penalty(env_id, 10_000.0)
+    assert penalty == (10_000.0 if penalised else 0.0)
+    envs, obs = vector_env(env_id, 1, hide_episode_ends=True)
+    length = 25
+    pool = SegmentPool(2000, 1, length)
+    while not pool.episode_ends.any():
+        obs, rollout, rewards, _, rollout_ends, _ = play(envs, obs, 5)
+        pool.add(torch.tensor(rollout), torch.tensor(rewards), torch.tensor(rollout_ends))
+    end = pool.episode_ends[:, 0].nonzero().item()
+    starts = torch.tensor([[[end - length + 1, 0], [end - 2 * length, 0]]])  # ends with the game, and one before
+    _, seg_rewards, seg_ends = pool.segments(starts)
+    returns = oracle_returns(seg_rewards, seg_ends, penalty)
+    assert returns.tolist() == [[seg_rewards[0, 0].sum().item() - penalty, seg_rewards[0, 1].sum().item()]]
+    if penalised:  # a game over is worse than anything a random player scores in the other clip
+        assert oracle_label(returns).item() == 0.0
+    assert oracle_label(torch.tensor([[3.0, 1.0], [-2.0, 5.0], [4.0, 4.0]])).tolist() == [1.0, 0.0, 0.5]
+
+
+TINY = ["--env-id", "BreakoutNoFrameskip-v4", "--num-envs", "2", "--total-timesteps", "2000", "--log-interval", "40"]
+
+
+def test_preference_run_logs_and_saves(run_script, tmp_path):
+    proc = run_script("prefa2c_atari.py", *TINY, "--num-labels", "10", "--initial-labels", "4", "--label-buffer-size",
+                      "8", "--pretrain-epochs", "3", "--pool-size", "400", "--reward-batch-size", "4",
+                      "--reward-norm-segments", "8", "--reward-pairs-per-step", "0.05", "--save-model")  # fmt: skip
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    logged = scalars(run_dir)
+    for tag in ["charts/episodic_return", "charts/learned_return", "charts/SPS", "reward/labels", "reward/train_loss",
+                "reward/val_loss", "reward/val_accuracy", "reward/l2_coef", "reward/true_reward_correlation",
+                "losses/value_loss", "losses/policy_loss", "losses/entropy"]:  # fmt: skip
+        assert tag in logged, tag
+    assert logged["reward/labels"][0] == 4 and logged["reward/labels"][-1] == 10  # 4 before RL, all by the end
+    assert "SPS=" in proc.stdout and "random-policy phase" in proc.stdout
+    checkpoint = torch.load(next(run_dir.glob("*.cleanrl_model")), weights_only=False)
+    preferences = checkpoint["preferences"]
+    assert preferences["frames"].shape == (8, 2, 28, 84, 84) and preferences["frames"].dtype == torch.uint8
+    assert preferences["num_added"] == 10 and set(preferences["mu"].tolist()) <= {0.0, 0.5, 1.0}
+    assert "agent" in checkpoint and "reward_ensemble" in checkpoint
+
+
+def test_true_reward_baseline_run(run_script, tmp_path):
+    proc = run_script("prefa2c_atari.py", *TINY, "--reward-source", "env", "--capture-video")
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    logged = scalars(run_dir)
+    assert "charts/episodic_return" in logged and "losses/value_loss" in logged and "charts/SPS" in logged
+    assert not any(tag.startswith("reward/") for tag in logged)
+    assert "SPS=" in proc.stdout
+    assert list((tmp_path / "videos").glob("*/*.mp4"))
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--env-id", "Pongg-v4"], "unknown env id"),
+        (["--env-id", "Hopper-v5"], "continuous actions"),
+        (["--env-id", "AsteroidsNoFrameskip-v4"], "no score rows"),
+        (["--num-labels", "0"], "--num-labels"),
+        (["--segment-length", "2000"], "--segment-length"),
+        (["--total-timesteps", "20000"], "label budget too large"),
+        (["--total-timesteps", "50"], "less than one rollout"),
+    ],
+)
+def test_bad_input_gives_one_line_error(run_script, flags, message):
+    proc = run_script("prefa2c_atari.py", *flags, check=False, timeout=120)
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], proc.stderr
