@@ -81,7 +81,7 @@ class Args:
     reward_source: Literal["pref", "env"] = "pref"
     """`pref`: PPO on the reward learned from preferences; `env`: plain PPO on the env's true reward (the baseline)"""
     fixed_horizon: bool | None = None
-    """train on fixed-horizon episodes, no termination (App. A); default: on for `pref`, off for `env`"""
+    """fixed-horizon episodes with rl-teacher's reward, no termination (App. A); default: on for `pref` only"""
     num_labels: int = 1400
     """the label budget: preference queries answered over the whole run"""
     segment_length: int | None = None
@@ -182,13 +182,27 @@ def check_args(args: Args) -> None:
 # ---------------------------------------------------------------------------------------------------------------
 # Environment
 # ---------------------------------------------------------------------------------------------------------------
-class FixedHorizon(gym.Wrapper):
-    """Hides termination from the learner and the reward model (App. A: a done signal leaks reward information),
-    and reports the return the *standard* env would have given, for evaluation against published PPO numbers."""
+# rl-teacher's per-task reward for fixed-horizon episodes (rl_teacher/envs.py, by one of the paper's authors): control
+# costs dropped, since a rater cannot see torques, and a height term instead of termination, so lying down costs.
+TEACHER_REWARD = {
+    "Hopper": lambda info, qpos: info["reward_forward"] + qpos[1] - 1,
+    "Walker2d": lambda info, qpos: info["reward_forward"] + qpos[1] - 2,
+    "HalfCheetah": lambda info, qpos: info["reward_forward"],
+    "Swimmer": lambda info, qpos: info["reward_forward"],
+    "Ant": lambda info, qpos: info["reward_forward"] + qpos[2] - 1.2,
+    "Reacher": lambda info, qpos: info["reward_dist"],
+}
 
-    def __init__(self, env: gym.Env, hide_termination: bool):
+
+class FixedHorizon(gym.Wrapper):
+    """With `fixed_horizon`: hides termination from the learner and the reward model (App. A: a done signal leaks
+    reward information) and pays TEACHER_REWARD, the reward the oracle judges by. Always reports the return the
+    *standard* env would have given, for evaluation against published PPO numbers."""
+
+    def __init__(self, env: gym.Env, fixed_horizon: bool):
         super().__init__(env)
-        self.hide_termination = hide_termination
+        self.fixed_horizon = fixed_horizon
+        self.teacher_reward = TEACHER_REWARD.get(env.spec.name) if fixed_horizon else None
 
     def reset(self, **kwargs):
         self.standard_return, self.standard_length, self.standard_done = 0.0, 0, False
@@ -197,13 +211,15 @@ class FixedHorizon(gym.Wrapper):
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        self.training_return += float(reward)
         if not self.standard_done:
             self.standard_return += float(reward)
             self.standard_length += 1
             # v5 envs built with terminate_when_unhealthy=False still know when the standard env would have ended.
             self.standard_done = terminated or not getattr(self.env.unwrapped, "is_healthy", True)
-        if self.hide_termination:
+        if self.teacher_reward is not None:
+            reward = self.teacher_reward(info, self.env.unwrapped.data.qpos)
+        self.training_return += float(reward)
+        if self.fixed_horizon:
             terminated = False
         if terminated or truncated:
             info["standard_return"], info["standard_length"] = self.standard_return, self.standard_length
@@ -212,7 +228,7 @@ class FixedHorizon(gym.Wrapper):
 
 
 def make_mujoco(env_id: str, fixed_horizon: bool, **kwargs) -> gym.Env:
-    """The standard env, or one that keeps running when unhealthy (then it earns no healthy bonus)."""
+    """The standard env, or one that keeps running when unhealthy."""
     if fixed_horizon:
         try:
             return gym.make(env_id, terminate_when_unhealthy=False, **kwargs)
@@ -228,7 +244,7 @@ def make_env(env_id, idx, capture_video, run_name, fixed_horizon):
             env = gym.wrappers.RecordVideo(env, f"videos/{run_name}")
         else:
             env = make_mujoco(env_id, fixed_horizon)
-        env = FixedHorizon(env, hide_termination=fixed_horizon)
+        env = FixedHorizon(env, fixed_horizon)
         return gym.wrappers.ClipAction(env)
 
     return thunk

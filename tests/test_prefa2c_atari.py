@@ -28,6 +28,11 @@ from prefa2c_atari import (
 
 GAMES = {"pong": "Pong", "breakout": "Breakout", "beam_rider": "BeamRider", "enduro": "Enduro",
          "seaquest": "Seaquest", "qbert": "Qbert", "space_invaders": "SpaceInvaders"}  # fmt: skip
+# Where the digits are in the 84x84 frame (rows, columns), read off frames of random play: score, and BeamRider's
+# enemy counter, Enduro's odometer and cars-to-pass counter.
+DIGITS = {"pong": (1, 9, 10, 68), "breakout": (2, 6, 18, 60), "beam_rider": (4, 16, 10, 57),
+          "enduro": (65, 75, 38, 54), "seaquest": (3, 7, 40, 57), "qbert": (2, 6, 17, 39),
+          "space_invaders": (4, 8, 0, 83)}  # fmt: skip
 
 
 def vector_env(env_id, num_envs, hide_episode_ends, seed=0):
@@ -56,25 +61,35 @@ def play(envs, obs, num_steps):
 def test_score_rows_are_blanked_and_nothing_else(game):
     env_id = f"{GAMES[game]}NoFrameskip-v4"
     start, stop = SCORE_ROWS[game]
+    top, bottom, left, right = DIGITS[game]
+    assert start <= top and bottom <= stop
     plain = gym.wrappers.AtariPreprocessing(gym.make(env_id, frameskip=1), noop_max=30, frame_skip=4)
     blanked = make_env(env_id, 1, False, "test", hide_episode_ends=False)()
     raw, _ = plain.reset(seed=3)
     obs, _ = blanked.reset(seed=3)
     rng = np.random.default_rng(0)
-    score_area_lit = False
-    for _ in range(100):
+    digits = raw[top:bottom, left:right]
+    lit, score_changed = False, []
+    for _ in range(400):
         frame = obs[-1]
         assert (frame[start:stop] == 0).all()
         assert np.array_equal(frame[:start], raw[:start]) and np.array_equal(frame[stop:], raw[stop:])
-        score_area_lit |= raw[start:stop].any()
+        lit |= raw[top:bottom, left:right].any()
         if game == "pong":
             assert raw[1:9, 12:26].any() and raw[1:9, 62:67].any()  # both players' score digits
         action = rng.integers(plain.action_space.n)
-        raw, _, terminated, truncated, _ = plain.step(action)
+        raw, reward, terminated, truncated, _ = plain.step(action)
         obs, *_ = blanked.step(action)
-        if terminated or truncated:
+        if reward:
+            score_changed.append(not np.array_equal(raw[top:bottom, left:right], digits))
+            digits = raw[top:bottom, left:right]
+        if terminated or truncated or len(score_changed) == 3:
             break
-    assert score_area_lit  # there was something to blank
+    assert lit  # there are digits to blank
+    if game != "enduro":  # random play scores within 400 steps
+        assert score_changed
+    if game != "qbert":  # Q*bert shows its score late, and blinks it
+        assert all(score_changed)  # the digits change when the score does
 
 
 def test_no_life_loss_or_game_over_reaches_the_learner_in_preference_mode():

@@ -135,12 +135,14 @@ def test_pool_segments_never_cross_an_episode_end():
 
 def test_training_env_never_terminates_and_reports_the_standard_return():
     actions = np.random.default_rng(0).uniform(-1, 1, (1000, 3))
-    env = FixedHorizon(make_mujoco("Hopper-v5", fixed_horizon=True), hide_termination=True)
+    env = FixedHorizon(make_mujoco("Hopper-v5", fixed_horizon=True), fixed_horizon=True)
     env.reset(seed=3)
     fixed_return = 0.0
     for t, action in enumerate(actions):
         _, reward, terminated, truncated, info = env.step(action)
         fixed_return += reward
+        # rl-teacher's Hopper reward: forward progress plus (height - 1), no control cost, no healthy bonus
+        assert reward == pytest.approx(info["reward_forward"] + env.unwrapped.data.qpos[1] - 1)
         assert not terminated
         assert truncated == (t == 999)
     fixed_info = info
@@ -158,6 +160,7 @@ def test_training_env_never_terminates_and_reports_the_standard_return():
     assert fixed_info["standard_length"] == length
     assert fixed_info["standard_return"] == pytest.approx(standard_return, rel=1e-9)
     assert fixed_info["training_return"] == pytest.approx(fixed_return, rel=1e-9)
+    assert fixed_return < -300  # lying on the ground for most of the episode costs about 0.7 per step
 
 
 @pytest.mark.parametrize(
