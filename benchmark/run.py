@@ -32,7 +32,8 @@ CONFIGS = {
     "pref350": ["--num-labels", "350"],
 }
 FIELDS = ["env_id", "config", "seed", "total_timesteps", "final_return_last10", "eval_return_mean", "eval_return_std",
-          "sps", "wall_time_s", "labels_used", "reward_val_accuracy", "true_reward_correlation", "command"]  # fmt: skip
+          "training_return_last10", "sps", "wall_time_s", "labels_used", "reward_val_accuracy",
+          "true_reward_correlation", "command"]  # fmt: skip
 
 
 @dataclass
@@ -98,10 +99,12 @@ def run_one(args: Args, env_id: str, config: str, seed: int) -> dict:
     logged = scalars(events_dir(folder))
     episode_returns = [v for _, v in logged.get("charts/episodic_return", [])]
     eval_returns = [v for _, v in logged.get("eval/episodic_return", [])]
+    training_returns = [v for _, v in logged.get("charts/training_return", [])]
     row = {
         "env_id": env_id, "config": config, "seed": seed, "total_timesteps": args.total_timesteps,
         "final_return_last10": np.mean(episode_returns[-10:]), "eval_return_mean": np.mean(eval_returns),
-        "eval_return_std": np.std(eval_returns), "sps": last(logged.get("charts/SPS", [])),
+        "eval_return_std": np.std(eval_returns), "training_return_last10": np.mean(training_returns[-10:]),
+        "sps": last(logged.get("charts/SPS", [])),
         "wall_time_s": round(wall_time(events_dir(folder))),
         "labels_used": int(last(logged.get("reward/labels", []), 0)),
         "reward_val_accuracy": last(logged.get("reward/val_accuracy", [])),
@@ -142,24 +145,27 @@ def plot(args: Args):
     import matplotlib.pyplot as plt
 
     rows = read_rows(args.csv)
+    panels = {"charts/episodic_return": "true return, standard env (with termination)",
+              "charts/training_return": "true return of the training episode"}  # fmt: skip
     for env_id in sorted({r["env_id"] for r in rows}):
-        fig, ax = plt.subplots(figsize=(6, 4))
-        for config in CONFIGS:
-            curves = []
-            for r in rows:
-                if r["env_id"] != env_id or r["config"] != config:
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+        for ax, (tag, ylabel) in zip(axes, panels.items(), strict=True):
+            for config in CONFIGS:
+                curves = []
+                for r in rows:
+                    if r["env_id"] != env_id or r["config"] != config:
+                        continue
+                    logged = scalars(events_dir(args.work / f"{env_id}__{config}__{r['seed']}"))
+                    steps, values = np.array(logged.get(tag, logged["charts/episodic_return"])).T
+                    grid = np.linspace(0, int(r["total_timesteps"]), 101)
+                    curves.append([smoothed(steps, values, g, 0.05 * grid[-1]) for g in grid])
+                if not curves:
                     continue
-                series = scalars(events_dir(args.work / f"{env_id}__{config}__{r['seed']}"))["charts/episodic_return"]
-                steps, values = np.array(series).T
-                grid = np.linspace(0, int(r["total_timesteps"]), 101)
-                curves.append([smoothed(steps, values, g, 0.05 * grid[-1]) for g in grid])
-            if not curves:
-                continue
-            curves = np.array(curves)
-            ax.plot(grid, np.nanmean(curves, 0), label=f"{config} ({len(curves)} seeds)")
-            ax.fill_between(grid, np.nanmin(curves, 0), np.nanmax(curves, 0), alpha=0.2)
-        ax.set(title=env_id, xlabel="environment steps", ylabel="true episodic return (standard env)")
-        ax.legend()
+                curves = np.array(curves)
+                ax.plot(grid, np.nanmean(curves, 0), label=f"{config} ({len(curves)} seeds)")
+                ax.fill_between(grid, np.nanmin(curves, 0), np.nanmax(curves, 0), alpha=0.2)
+            ax.set(title=env_id, xlabel="environment steps", ylabel=ylabel)
+            ax.legend()
         fig.tight_layout()
         fig.savefig(HERE / f"{env_id}.png", dpi=100)
         print(f"wrote {HERE / f'{env_id}.png'}")
@@ -175,19 +181,18 @@ def table(args: Args):
     def mean(env_id, config, key):
         return np.mean([float(r[key]) for r in groups.get((env_id, config), [])] or [np.nan])
 
-    header = ["env", "config", "seeds", "return, last 10 episodes", "eval return (10 ep.)", "ratio to PPO", "SPS",
-              "SPS ratio", "labels", "val. accuracy", "reward corr."]  # fmt: skip
+    header = ["env", "config", "seeds", "return, last 10 episodes", "ratio to PPO", "eval return (10 ep.)",
+              "training return, last 10", "SPS", "labels", "val. accuracy", "reward corr."]  # fmt: skip
     lines = ["| " + " | ".join(header) + " |", "|---" * len(header) + "|"]
     for (env_id, config), group in sorted(groups.items()):
-        values = {k: np.array([float(r[k]) for r in group]) for k in FIELDS[4:12]}
+        values = {k: np.array([float(r[k]) for r in group]) for k in FIELDS[4:13]}
         ret, ev = values["final_return_last10"], values["eval_return_mean"]
-        lines.append(
-            f"| {env_id} | {config} | {len(group)} | {ret.mean():.0f} ± {ret.std():.0f} "
-            f"| {ev.mean():.0f} ± {ev.std():.0f} "
-            f"| {ret.mean() / mean(env_id, 'env', 'final_return_last10'):.2f} | {values['sps'].mean():.0f} "
-            f"| {values['sps'].mean() / mean(env_id, 'env', 'sps'):.2f} | {values['labels_used'].mean():.0f} "
-            f"| {values['reward_val_accuracy'].mean():.2f} | {values['true_reward_correlation'].mean():.2f} |"
-        )
+        cells = [env_id, config, len(group), f"{ret.mean():.0f} ± {ret.std():.0f}",
+                 f"{ret.mean() / mean(env_id, 'env', 'final_return_last10'):.2f}", f"{ev.mean():.0f} ± {ev.std():.0f}",
+                 f"{values['training_return_last10'].mean():.0f}", f"{values['sps'].mean():.0f}",
+                 f"{values['labels_used'].mean():.0f}", f"{values['reward_val_accuracy'].mean():.2f}",
+                 f"{values['true_reward_correlation'].mean():.2f}"]  # fmt: skip
+        lines.append("| " + " | ".join(str(c) for c in cells) + " |")
     (HERE / "results.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
