@@ -99,7 +99,7 @@ def run_one(args: Args, env_id: str, config: str, seed: int) -> dict:
     logged = scalars(events_dir(folder))
     episode_returns = [v for _, v in logged.get("charts/episodic_return", [])]
     eval_returns = [v for _, v in logged.get("eval/episodic_return", [])]
-    training_returns = [v for _, v in logged.get("charts/training_return", [])]
+    training_returns = [v for _, v in logged.get("charts/training_return", [])] or episode_returns  # older runs
     row = {
         "env_id": env_id, "config": config, "seed": seed, "total_timesteps": args.total_timesteps,
         "final_return_last10": np.mean(episode_returns[-10:]), "eval_return_mean": np.mean(eval_returns),

@@ -133,6 +133,17 @@ def test_network_shapes():
     assert action.shape == logprob.shape == entropy.shape == (2,) and value.shape == (2, 1)
 
 
+def test_reward_normalisation_gives_mean_zero_std_one():
+    torch.manual_seed(0)
+    ensemble = RewardEnsemble(ensemble_size=3, dropout=0.5)
+    obs = torch.randint(0, 256, (100, 3, 4, 84, 84), dtype=torch.uint8)  # (steps, envs, ...), as a rollout
+    ensemble.fit_normalization(obs)
+    reward = ensemble(obs)
+    assert reward.shape == (100, 3)
+    assert reward.mean().item() == pytest.approx(0.0, abs=1e-4)
+    assert reward.std().item() == pytest.approx(1.0, abs=1e-4)
+
+
 def test_pool_rebuilds_the_stacks_never_crosses_a_game_end_and_keeps_its_memory_bound():
     envs, obs = vector_env("BreakoutNoFrameskip-v4", 2, hide_episode_ends=True, seed=1)
     length, pool_size = 25, 400  # 200 steps per env, fewer than played
