@@ -1,0 +1,744 @@
+# A2C on Atari with a reward learned from preferences: Christiano et al., "Deep reinforcement learning from human
+# preferences", NeurIPS 2017 (arXiv:1706.03741), App. A.2. The policy is CleanRL's ppo_atari.py Agent (the Nature
+# CNN), trained by synchronous A2C with OpenAI baselines' settings, as in the paper. Mirrors prefppo_continuous.py.
+import math
+import os
+import random
+import time
+from dataclasses import dataclass
+from functools import partial
+from typing import Literal
+
+import ale_py
+import gymnasium as gym
+import numpy as np
+import torch
+import tyro
+from torch import nn, optim
+from torch.distributions.categorical import Categorical
+from torch.utils.tensorboard import SummaryWriter
+
+gym.register_envs(ale_py)
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=False`"""
+    cuda: bool = True
+    """if toggled, cuda will be used when it is available"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases"""
+    wandb_project_name: str = "prefa2c"
+    """the wandb's project name"""
+    wandb_entity: str | None = None
+    """the entity (team) of wandb's project"""
+    capture_video: bool = False
+    """whether to capture videos of the agent's performance (check out `videos` folder)"""
+    save_model: bool = False
+    """whether to save the policy, the reward ensemble and the preference database into `runs/{run_name}`"""
+
+    # Algorithm specific arguments (App. A.2)
+    env_id: str = "PongNoFrameskip-v4"
+    """the id of the Atari game (ALE); one of the games of SCORE_ROWS, whose score area is blanked"""
+    total_timesteps: int = 50000000
+    """total agent steps (4 frames each), the random-policy phase of preference learning included (the paper: 50M)"""
+    learning_rate: float = 7e-4
+    """the learning rate of the optimizer"""
+    num_envs: int = 16
+    """the number of parallel game environments"""
+    num_steps: int = 5
+    """the number of steps to run in each environment per policy rollout (A2C's n)"""
+    anneal_lr: bool = True
+    """Toggle learning rate annealing for policy and value networks"""
+    anneal_lr_timesteps: int = 80000000
+    """RL step at which the linearly annealed learning rate reaches zero, or the end of the run if later (paper: 80M)"""
+    gamma: float = 0.99
+    """the discount factor gamma"""
+    gae_lambda: float = 1.0
+    """the lambda for the general advantage estimation; 1 gives A2C's n-step returns"""
+    ent_coef: float = 0.01
+    """coefficient of the entropy"""
+    vf_coef: float = 0.5
+    """coefficient of the value function (its loss is the mean squared error, as in baselines' A2C)"""
+    max_grad_norm: float = 0.5
+    """the maximum norm for the gradient clipping"""
+    rmsprop_alpha: float = 0.99
+    """the smoothing constant of RMSProp"""
+    rmsprop_eps: float = 1e-5
+    """the epsilon of RMSProp"""
+    log_interval: int = 100
+    """rollouts between two logs of the losses and the progress line"""
+
+    # Preference learning arguments (Sec. 2.2 and App. A.2 of the paper)
+    reward_source: Literal["pref", "env"] = "pref"
+    """`pref`: A2C on the reward learned from preferences; `env`: plain A2C on the clipped game score (the baseline)"""
+    num_labels: int = 3300
+    """the label budget: preference queries answered over the whole run (the paper: 3.3k, 5.5k or 10k)"""
+    segment_length: int = 25
+    """steps per query segment (App. A.2: 25, 1.7 s at 15 fps)"""
+    ensemble_size: int = 3
+    """reward predictors in the ensemble, each fitted to its own bootstrap resample (1 turns the ensemble off)"""
+    reward_dropout: float = 0.5
+    """dropout probability after every conv layer of the reward predictors (App. A.2: 0.5)"""
+    reward_l2: float = 1e-3
+    """initial L2 coefficient, then adapted to keep validation loss in [1.1, 1.5] x training loss (0 turns L2 off)"""
+    label_noise: float = 0.1
+    """assumed chance that the teacher answers uniformly at random: P' = (1 - noise) P + noise / 2 (0 turns it off)"""
+    query_selection: Literal["disagreement", "random"] = "disagreement"
+    """`disagreement`: ask the pairs whose predicted preference varies most across the ensemble; `random`: any"""
+    candidate_multiplier: int = 10
+    """candidate pairs sampled per query asked, for the disagreement picker"""
+    initial_labels: int = 500
+    """labels asked on rollouts of the randomly initialised policy, before RL starts (App. A.2: 500)"""
+    label_schedule_horizon: float = 5e6
+    """T0 of the label rate, proportional to T0 / (T + T0) at RL step T (App. A.2: 5e6)"""
+    label_buffer_size: int = 3000
+    """labels kept, the latest (App. A.2: 3,000); each holds 2 x 28 uint8 frames of 84x84, 395 KB: 1.1 GiB for 3,000"""
+    pretrain_epochs: int = 200
+    """epochs over the initial labels before RL starts"""
+    reward_pairs_per_step: float = 0.1
+    """labelled pairs the reward model trains on per RL step (App. A.2: about 1 per 10), in rounds of one epoch"""
+    reward_batch_size: int = 16
+    """labelled pairs per reward-model minibatch"""
+    reward_learning_rate: float = 3e-4
+    """Adam learning rate of the reward ensemble"""
+    reward_std: float = 0.05
+    """std of the learned reward given to A2C (App. A.2: 0.05, so that A2C's usual settings fit)"""
+    reward_norm_segments: int = 64
+    """pool segments on which the learned reward is renormalised after every training round"""
+    pool_size: int = 25000
+    """steps kept to cut queries from, as a uint8 84x84 frame + 6 bytes: pool-size x 7,062 bytes, 168 MiB for 25,000"""
+    episode_end_penalty: float = 10000.0
+    """points the oracle takes off a clip in which the game ends, in all games but Pong (App. A); > any clip's score"""
+
+    # to be filled in runtime
+    batch_size: int = 0
+    """the batch size (computed in runtime)"""
+    num_iterations: int = 0
+    """the number of iterations (computed in runtime)"""
+    num_random_iterations: int = 0
+    """rollouts of the initial policy before RL starts (computed in runtime)"""
+
+
+# Rows [start, stop) of the 84x84 frame that show the score (App. A.2), set to 0 in what the policy and the reward
+# model see; also BeamRider's enemy counter (rows 12-15) and Enduro's dashboard (odometer, day, cars to pass).
+# Measured on frames of random play: the rows whose pixels change when the score does, checked by eye (see tests).
+# Whole rows go: Breakout's lives digit too, and Q*bert's head when he stands on the top cube (rows 4-5).
+SCORE_ROWS = {
+    "pong": (0, 9),
+    "breakout": (0, 6),
+    "beam_rider": (0, 16),
+    "enduro": (64, 77),
+    "seaquest": (0, 7),
+    "qbert": (0, 6),
+    "space_invaders": (0, 8),
+}
+FRAME_SIZE, FRAME_STACK = 84, 4
+
+
+def fail(message: str):
+    """A one-line error and exit code 1, instead of a traceback from deep inside."""
+    raise SystemExit(f"error: {message}")
+
+
+def check_args(args: Args) -> None:
+    """Rejects impossible settings up front, and fills in the runtime sizes."""
+    try:
+        spec = gym.spec(args.env_id)
+    except gym.error.Error as e:
+        fail(f"unknown env id {args.env_id!r} ({e}); pick an Atari game such as PongNoFrameskip-v4")
+    if spec.entry_point != "ale_py.env:AtariEnv":
+        probe = gym.make(spec)
+        action_space = probe.action_space
+        probe.close()
+        kind = "continuous actions" if isinstance(action_space, gym.spaces.Box) else f"a {action_space} action space"
+        fail(
+            f"{args.env_id} is not an Atari game (it has {kind}); this script needs ALE's pixels and discrete actions, "
+            "use prefppo_continuous.py for continuous control"
+        )
+    game = spec.kwargs["game"]
+    if game not in SCORE_ROWS or spec.kwargs.get("obs_type", "rgb") != "rgb":
+        fail(f"no score rows known for {args.env_id} (pixel games: {', '.join(SCORE_ROWS)}); add them to SCORE_ROWS")
+    args.batch_size = args.num_envs * args.num_steps
+    args.num_iterations = args.total_timesteps // args.batch_size
+    if args.num_iterations < 1:
+        fail(f"--total-timesteps {args.total_timesteps} is less than one rollout ({args.batch_size} steps)")
+    if args.reward_source == "env":
+        return
+    if args.num_labels < 1:
+        fail(f"--num-labels must be at least 1, got {args.num_labels}")
+    if args.ensemble_size < 1:
+        fail(f"--ensemble-size must be at least 1, got {args.ensemble_size}")
+    if not 0 <= args.label_noise < 1:
+        fail(f"--label-noise must be in [0, 1), got {args.label_noise}")
+    if min(args.initial_labels, args.label_buffer_size, args.reward_batch_size) < 1:
+        fail("--initial-labels, --label-buffer-size and --reward-batch-size must be at least 1")
+    pool_steps = args.pool_size // args.num_envs - (FRAME_STACK - 1)  # a segment's first stack reaches 3 steps back
+    if not 1 <= args.segment_length <= pool_steps:
+        fail(
+            f"--segment-length {args.segment_length} must be between 1 and the {pool_steps} steps the pool keeps per "
+            f"env (--pool-size {args.pool_size} / --num-envs {args.num_envs}, less {FRAME_STACK - 1} of stack history)"
+        )
+    # Enough random-policy steps that the initial labels' segments need not overlap: two segments per label.
+    initial_steps = 2 * args.segment_length * min(args.initial_labels, args.num_labels)
+    steps_per_env = max(math.ceil(initial_steps / args.num_envs), args.segment_length)
+    args.num_random_iterations = math.ceil(steps_per_env / args.num_steps)
+    if args.num_random_iterations >= args.num_iterations:
+        fail(
+            f"label budget too large for the run: {args.num_labels} labels need {args.num_random_iterations} "
+            f"random-policy rollouts of the {args.num_iterations} in --total-timesteps {args.total_timesteps}; "
+            "lower --num-labels or --initial-labels, or raise --total-timesteps"
+        )
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Environment
+# ---------------------------------------------------------------------------------------------------------------
+class ContinuousEpisode(gym.Wrapper):
+    """Hides every episode end from the learner and the reward model (App. A: "we do not send life loss or episode
+    end signals to the agent"): the game is reset here, so the vector env never sees a done. Life losses never end
+    an episode in either mode (AtariPreprocessing's terminal_on_life_loss is off)."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if terminated or truncated:  # RecordEpisodeStatistics, inside, has put the finished game into `info`
+            obs, _ = self.env.reset()
+        return obs, reward, False, False, info
+
+
+def blank_score(frame: np.ndarray, rows: tuple[int, int]) -> np.ndarray:
+    """The 84x84 frame with the score rows set to 0 (App. A.2: the score would give the reward away)."""
+    frame = frame.copy()
+    frame[rows[0] : rows[1]] = 0
+    return frame
+
+
+def make_env(env_id, idx, capture_video, run_name, hide_episode_ends):
+    def thunk():
+        if capture_video and idx == 0:
+            env = gym.make(env_id, frameskip=1, render_mode="rgb_array")
+            env = gym.wrappers.RecordVideo(env, f"videos/{run_name}")
+        else:
+            env = gym.make(env_id, frameskip=1)
+        env = gym.wrappers.RecordEpisodeStatistics(env)  # the true game score, before anything clips or hides it
+        # Mnih et al. (2015): 1-30 no-ops, max over the last 2 of 4 skipped frames, 84x84 gray; no life-loss ends
+        env = gym.wrappers.AtariPreprocessing(env, noop_max=30, frame_skip=4, screen_size=FRAME_SIZE)
+        blank = partial(blank_score, rows=SCORE_ROWS[gym.spec(env_id).kwargs["game"]])
+        env = gym.wrappers.TransformObservation(env, blank, env.observation_space)
+        env = gym.wrappers.FrameStackObservation(env, FRAME_STACK)
+        return ContinuousEpisode(env) if hide_episode_ends else env
+
+    return thunk
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Reward ensemble (Sec. 2.2.3, App. A.2)
+# ---------------------------------------------------------------------------------------------------------------
+def stack_frames(seg_frames):
+    """A segment's observations from its L + 3 frames: (..., L + 3, 84, 84) -> (..., L, 4, 84, 84)."""
+    return seg_frames.unfold(-3, FRAME_STACK, 1).movedim(-1, -3)
+
+
+class RewardEnsemble(nn.Module):
+    """K predictors r(o) of the 84x84x4 observation alone, no action (App. A.2): 4 conv layers of 16 filters (7x7
+    stride 3, 5x5 stride 2, 3x3, 3x3), each with batch norm, leaky ReLU 0.01 and dropout, then FC 64 and a scalar."""
+
+    def __init__(self, ensemble_size: int, dropout: float):
+        super().__init__()
+        self.members = nn.ModuleList(self.member(dropout) for _ in range(ensemble_size))
+        self.register_buffer("member_mean", torch.zeros(ensemble_size))
+        self.register_buffer("member_std", torch.ones(ensemble_size))
+        self.register_buffer("reward_mean", torch.zeros(()))
+        self.register_buffer("reward_std", torch.ones(()))
+
+    @staticmethod
+    def member(dropout):
+        layers, channels = [], FRAME_STACK
+        for kernel, stride in [(7, 3), (5, 2), (3, 1), (3, 1)]:  # 84 -> 26 -> 11 -> 9 -> 7
+            layers += [
+                nn.Conv2d(channels, 16, kernel, stride),
+                nn.BatchNorm2d(16),
+                nn.LeakyReLU(0.01),
+                nn.Dropout(dropout),
+            ]
+            channels = 16
+        return nn.Sequential(*layers, nn.Flatten(), nn.Linear(16 * 7 * 7, 64), nn.LeakyReLU(0.01), nn.Linear(64, 1))
+
+    def member_rewards(self, obs):
+        """Per-step reward of every member: uint8 (..., 4, 84, 84) -> (K, ...)."""
+        x = obs.reshape(-1, *obs.shape[-3:]).float() / 255.0
+        return torch.stack([member(x).squeeze(-1) for member in self.members]).reshape(-1, *obs.shape[:-3])
+
+    def segment_returns(self, seg_frames):
+        """Summed, undiscounted reward of each segment per member (Eq. 1): (..., L + 3, 84, 84) -> (K, ...)."""
+        return self.member_rewards(stack_frames(seg_frames)).sum(-1)
+
+    def forward(self, obs):
+        """The reward given to A2C: members normalised on their own, averaged, normalised again (Sec. 2.2.3)."""
+        return self.normalize(self.member_rewards(obs))
+
+    def normalize(self, members):
+        members = members.movedim(0, -1)
+        return (((members - self.member_mean) / self.member_std).mean(-1) - self.reward_mean) / self.reward_std
+
+    @torch.no_grad()
+    def fit_normalization(self, obs):
+        """Sets every member, and their mean, to zero mean and unit std on the given steps."""
+        self.eval()
+        members = self.member_rewards(obs).flatten(1)  # computed once: a convnet pass is not free
+        self.member_mean, self.member_std = members.mean(1), members.std(1).clamp_min(1e-8)
+        self.reward_mean.zero_(), self.reward_std.fill_(1.0)
+        reward = self.normalize(members)
+        self.reward_mean, self.reward_std = reward.mean(), reward.std().clamp_min(1e-8)
+
+    def l2_penalty(self):
+        """Sum of squared weights of the conv and linear layers, per member: (K,)."""
+        return torch.stack(
+            [sum(p.pow(2).sum() for name, p in m.named_parameters() if name.endswith("weight") and p.dim() > 1)
+             for m in self.members]
+        )  # fmt: skip
+
+
+def preference_loss(returns, mu, label_noise):
+    """Bradley-Terry cross-entropy (Eq. 1-2) with the label-noise mixture P' = (1 - e) P + e / 2 (Sec. 2.2.3).
+    returns: (..., 2) summed rewards of the two segments; mu: (...) probability that the first is preferred."""
+    logit = returns[..., 0] - returns[..., 1]
+    log_keep = math.log1p(-label_noise)
+    log_random = torch.full_like(logit, math.log(label_noise / 2) if label_noise > 0 else -math.inf)
+    log_p_first = torch.logaddexp(log_keep + nn.functional.logsigmoid(logit), log_random)
+    log_p_second = torch.logaddexp(log_keep + nn.functional.logsigmoid(-logit), log_random)
+    return -(mu * log_p_first + (1 - mu) * log_p_second)
+
+
+def adapt_l2(l2_coef, train_loss, val_loss, factor=1.1):
+    """Raises L2 where validation loss exceeds 1.5x training loss, lowers it below 1.1x (App. A)."""
+    ratio = val_loss / train_loss
+    return torch.where(ratio > 1.5, l2_coef * factor, torch.where(ratio < 1.1, l2_coef / factor, l2_coef))
+
+
+class PreferenceDB:
+    """The labelled pairs D, a ring buffer of the latest `capacity` (App. A.2: the last 3,000, so that new labels
+    weigh enough): both segments' uint8 frames, the label mu = P(first preferred), the true returns (diagnostics
+    only), and per member a Poisson(1) bootstrap count: a count of 0, chance 1/e, puts the pair in that member's
+    held-out validation set (Sec. 2.2.3: bootstrap resamples, 1/e held out)."""
+
+    def __init__(self, capacity, segment_length, ensemble_size):
+        self.size, self.num_added = 0, 0
+        frames = (capacity, 2, segment_length + FRAME_STACK - 1, FRAME_SIZE, FRAME_SIZE)
+        self.frames = torch.empty(frames, dtype=torch.uint8)  # unwritten pages take no memory; only [:size] is read
+        self.mu = torch.zeros(capacity)
+        self.true_returns = torch.zeros(capacity, 2)
+        self.counts = torch.zeros(capacity, ensemble_size)
+
+    def __len__(self):
+        return self.size
+
+    def add(self, frames, mu, true_returns):
+        capacity, num_new = len(self.mu), len(mu)
+        frames, mu, true_returns = frames[-capacity:], mu[-capacity:], true_returns[-capacity:]  # the newest fit
+        new = (self.num_added + num_new - len(mu) + torch.arange(len(mu))) % capacity  # overwrites the oldest
+        self.frames[new], self.mu[new], self.true_returns[new] = frames, mu, true_returns
+        self.counts[new] = torch.poisson(torch.ones(len(mu), self.counts.shape[1]))
+        self.num_added += num_new
+        self.size = min(self.size + num_new, capacity)
+        starved = self.counts[: self.size].sum(0) == 0  # every member needs at least one training pair
+        self.counts[new[-1], starved] = 1
+
+    def state_dict(self):
+        order = (self.num_added + torch.arange(self.size)) % max(self.size, 1)  # oldest first
+        return {"frames": self.frames[order], "mu": self.mu[order], "true_returns": self.true_returns[order],
+                "counts": self.counts[order], "num_added": self.num_added}  # fmt: skip
+
+
+def train_reward_ensemble(reward_ensemble, optimizer, db, l2_coef, num_updates, batch_size, label_noise, device):
+    """Minibatches shared by all members in one pass. Each member weights a pair by its bootstrap count, so the
+    pairs it holds out (count 0) give its validation loss and accuracy at no extra cost; then L2 adapts (App. A).
+    Returns the new L2 coefficients and, per member, training loss, validation loss and validation accuracy."""
+    reward_ensemble.train()
+    sums = torch.zeros(6, len(l2_coef), device=device)  # over the round, per member: see `batch_sums`
+    for _ in range(num_updates):
+        idx = torch.randint(len(db), (batch_size,))
+        mu, counts = db.mu[idx].to(device), db.counts[idx].T.to(device)
+        returns = reward_ensemble.segment_returns(db.frames[idx].to(device))  # (K, B, 2)
+        loss = preference_loss(returns, mu, label_noise)  # (K, B)
+        train_loss = (loss * counts).sum(1) / counts.sum(1).clamp_min(1)
+        optimizer.zero_grad()
+        (train_loss + l2_coef * reward_ensemble.l2_penalty()).sum().backward()
+        optimizer.step()
+        with torch.no_grad():
+            held_out, decided = (counts == 0).float(), (mu != 0.5).float()
+            correct = ((returns[..., 0] > returns[..., 1]).float() == mu).float()
+            batch_sums = [
+                loss * counts,
+                counts,
+                loss * held_out,
+                held_out,
+                correct * held_out * decided,
+                held_out * decided,
+            ]
+            sums += torch.stack([x.sum(1) for x in batch_sums])
+    train_loss, val_loss, val_accuracy = (sums[i] / sums[i + 1].clamp_min(1) for i in (0, 2, 4))
+    l2_coef = torch.where(sums[3] > 0, adapt_l2(l2_coef, train_loss, val_loss), l2_coef)
+    return l2_coef, train_loss, val_loss, val_accuracy
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Query picker
+# ---------------------------------------------------------------------------------------------------------------
+class SegmentPool:
+    """The latest steps of every env, a fixed-size ring buffer, from which candidate segments are cut; a segment
+    never spans an episode end. Each step keeps only the newest frame of its stack and how far back (0-3 steps) the
+    stack reaches inside its episode: FrameStackObservation pads an episode's first stacks with its first frame."""
+
+    BYTES_PER_STEP = FRAME_SIZE * FRAME_SIZE + 1 + 4 + 1  # frame, stack depth, true reward, episode end
+
+    def __init__(self, pool_size: int, num_envs: int, segment_length: int):
+        self.capacity, self.segment_length = pool_size // num_envs, segment_length  # steps per env
+        self.frames = torch.empty(self.capacity, num_envs, FRAME_SIZE, FRAME_SIZE, dtype=torch.uint8)  # lazily
+        self.depth = torch.zeros(self.capacity, num_envs, dtype=torch.uint8)
+        self.true_rewards = torch.zeros(self.capacity, num_envs)
+        self.episode_ends = torch.zeros(self.capacity, num_envs, dtype=torch.bool)
+        self.steps = 0  # added per env, ever
+        self.next_depth = torch.zeros(num_envs, dtype=torch.uint8)  # the first observation follows a reset
+
+    @property
+    def nbytes(self):
+        return sum(t.nbytes for t in (self.frames, self.depth, self.true_rewards, self.episode_ends))
+
+    def add(self, obs, true_rewards, episode_ends):
+        """One rollout: uint8 stacks (T, E, 4, 84, 84), true rewards (T, E) and episode ends (T, E)."""
+        for t in range(len(obs)):
+            pos = self.steps % self.capacity
+            self.frames[pos], self.true_rewards[pos] = obs[t, :, -1].cpu(), true_rewards[t].cpu()
+            self.depth[pos], self.episode_ends[pos] = self.next_depth, episode_ends[t].cpu().bool()
+            self.next_depth = torch.where(self.episode_ends[pos], 0, (self.next_depth + 1).clamp_max(FRAME_STACK - 1))
+            self.steps += 1
+
+    def sample_pairs(self, num_pairs: int):
+        """Uniform over valid segment starts: (num_pairs, 2, 2) of (step, env), step counted since the first add."""
+        oldest, L = max(0, self.steps - self.capacity), self.segment_length
+        ring = torch.arange(oldest, self.steps) % self.capacity  # oldest first
+        ends = self.episode_ends[ring].int()
+        ends_before = torch.cat([torch.zeros_like(ends[:1]), ends.cumsum(0)])  # (n+1, E)
+        # start t is valid when no episode ends on steps t .. t+L-2 (it may end on the segment's last step) and
+        # the frames its first stack reaches back to are still kept
+        ends_inside = ends_before[L - 1 : len(ring)] - ends_before[: len(ring) - L + 1]
+        history = torch.arange(len(ring) - L + 1).unsqueeze(1) >= self.depth[ring[: len(ring) - L + 1]]
+        starts = ((ends_inside == 0) & history).nonzero()  # (m, 2): step, env
+        starts[:, 0] += oldest
+        return starts[torch.randint(len(starts), (2 * num_pairs,))].view(num_pairs, 2, 2)
+
+    def segments(self, starts):
+        """The segments at `starts` (..., 2): uint8 frames (..., L + 3, 84, 84), true rewards and ends (..., L)."""
+        step, env = starts[..., :1], starts[..., 1:]
+        depth = self.depth[step % self.capacity, env].long()
+        lags = torch.arange(FRAME_STACK - 1, 0, -1)  # the first stack's older frames, clamped at the episode start
+        frame_steps = torch.cat([step - torch.minimum(lags, depth), step + torch.arange(self.segment_length)], -1)
+        steps = frame_steps[..., FRAME_STACK - 1 :] % self.capacity
+        return (self.frames[frame_steps % self.capacity, env], self.true_rewards[steps, env],
+                self.episode_ends[steps, env])  # fmt: skip
+
+
+def pick_queries(reward_ensemble, pool, candidates, num_queries, query_selection, batch_size, device):
+    """Indices of the candidate pairs to ask: those whose predicted P[first preferred] varies most across the
+    ensemble (Sec. 2.2.4), or the first ones, since candidates are already drawn at random. Candidates are
+    (step, env) starts in the pool, cut into segments a batch at a time to bound the memory."""
+    if query_selection == "random":
+        return torch.arange(num_queries)
+    reward_ensemble.eval()
+    variances = []
+    with torch.no_grad():
+        for batch in candidates.split(batch_size):
+            returns = reward_ensemble.segment_returns(pool.segments(batch)[0].to(device))
+            p_first = torch.sigmoid(returns[..., 0] - returns[..., 1])  # (K, n)
+            variances.append(p_first.var(0, unbiased=False))
+    return torch.cat(variances).topk(num_queries).indices.cpu()
+
+
+def labels_wanted(rl_step: int, rl_total_steps: int, num_labels: int, initial_labels: int, horizon: float) -> int:
+    """Labels the schedule wants by RL step T: the initial labels at T = 0, then a rate proportional to
+    horizon / (T + horizon) (App. A.2), integrated and rescaled so the whole budget is spent at the end."""
+    initial = min(initial_labels, num_labels)
+    spent = math.log1p(rl_step / horizon) / math.log1p(rl_total_steps / horizon)
+    return min(num_labels, initial + math.floor((num_labels - initial) * min(1.0, spent) + 1e-9))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Oracle teacher
+# ---------------------------------------------------------------------------------------------------------------
+def oracle_end_penalty(env_id: str, penalty: float) -> float:
+    """The oracle replaces episode ends by a penalty in every game but Pong (App. A)."""
+    return 0.0 if gym.spec(env_id).kwargs["game"] == "pong" else penalty
+
+
+def oracle_returns(true_rewards, episode_ends, end_penalty):
+    """What the oracle ranks segments by: their game score, less `end_penalty` per episode end in them.
+    true_rewards, episode_ends: (..., L); returns (...)."""
+    return true_rewards.sum(-1) - end_penalty * episode_ends.float().sum(-1)
+
+
+def oracle_label(true_returns):
+    """The paper's synthetic teacher: prefers the segment with the higher true return; equal returns give 0.5.
+    true_returns: (n, 2); returns mu = P(first preferred), (n,)."""
+    return (torch.sign(true_returns[:, 0] - true_returns[:, 1]) + 1) / 2
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# A2C learner
+# ---------------------------------------------------------------------------------------------------------------
+def layer_init(layer, std=2**0.5, bias_const=0.0):
+    torch.nn.init.orthogonal_(layer.weight, std)
+    torch.nn.init.constant_(layer.bias, bias_const)
+    return layer
+
+
+class Agent(nn.Module):
+    def __init__(self, envs):
+        super().__init__()
+        self.network = nn.Sequential(
+            layer_init(nn.Conv2d(FRAME_STACK, 32, 8, stride=4)), nn.ReLU(),
+            layer_init(nn.Conv2d(32, 64, 4, stride=2)), nn.ReLU(),
+            layer_init(nn.Conv2d(64, 64, 3, stride=1)), nn.ReLU(),
+            nn.Flatten(),
+            layer_init(nn.Linear(64 * 7 * 7, 512)), nn.ReLU(),
+        )  # fmt: skip
+        self.actor = layer_init(nn.Linear(512, envs.single_action_space.n), std=0.01)
+        self.critic = layer_init(nn.Linear(512, 1), std=1)
+
+    def get_value(self, x):
+        return self.critic(self.network(x / 255.0))
+
+    def get_action_and_value(self, x, action=None):
+        hidden = self.network(x / 255.0)
+        probs = Categorical(logits=self.actor(hidden))
+        if action is None:
+            action = probs.sample()
+        return action, probs.log_prob(action), probs.entropy(), self.critic(hidden)
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    check_args(args)
+    preferences = args.reward_source == "pref"
+    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    if args.track:
+        import wandb
+
+        wandb.init(
+            project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+            config=vars(args), name=run_name, monitor_gym=True, save_code=True,
+        )  # fmt: skip
+    writer = SummaryWriter(f"runs/{run_name}")
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in vars(args).items()),
+    )
+
+    # TRY NOT TO MODIFY: seeding
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    # env setup: one endless episode per env for preference learning (App. A), the standard env for the baseline.
+    # SAME_STEP autoreset keeps every stored step a real transition (gymnasium 1.x defaults to NEXT_STEP).
+    envs = gym.vector.SyncVectorEnv(
+        [make_env(args.env_id, i, args.capture_video, run_name, preferences) for i in range(args.num_envs)],
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    )
+    obs_shape = envs.single_observation_space.shape
+
+    agent = Agent(envs).to(device)
+    optimizer = optim.RMSprop(agent.parameters(), lr=args.learning_rate, alpha=args.rmsprop_alpha, eps=args.rmsprop_eps)
+    if preferences:
+        reward_ensemble = RewardEnsemble(args.ensemble_size, args.reward_dropout).to(device)
+        reward_optimizer = optim.Adam(reward_ensemble.parameters(), lr=args.reward_learning_rate)
+        l2_coef = torch.full((args.ensemble_size,), args.reward_l2, device=device)
+        train_loss = val_loss = val_accuracy = torch.full((args.ensemble_size,), math.nan)
+        db = PreferenceDB(args.label_buffer_size, args.segment_length, args.ensemble_size)
+        pool = SegmentPool(args.pool_size, args.num_envs, args.segment_length)
+        end_penalty = oracle_end_penalty(args.env_id, args.episode_end_penalty)
+        reward_credit = 0.0  # labelled pairs the reward model may train on, accrued at reward_pairs_per_step
+        logged_rewards, logged_true_rewards = [], []  # since the last correlation logged
+
+    # ALGO Logic: Storage setup
+    obs = torch.zeros((args.num_steps, args.num_envs) + obs_shape, dtype=torch.uint8).to(device)
+    actions = torch.zeros((args.num_steps, args.num_envs), dtype=torch.long).to(device)
+    true_rewards = torch.zeros((args.num_steps, args.num_envs)).to(device)
+    dones = torch.zeros((args.num_steps, args.num_envs)).to(device)
+    episode_ends = torch.zeros((args.num_steps, args.num_envs)).to(device)
+    values = torch.zeros((args.num_steps, args.num_envs)).to(device)
+    learned_return = np.zeros(args.num_envs)
+
+    # TRY NOT TO MODIFY: start the game
+    global_step = 0
+    start_time = time.time()
+    next_obs, _ = envs.reset(seed=args.seed)
+    next_obs = torch.tensor(next_obs, device=device)
+    envs.action_space.seed(args.seed)
+    next_done = torch.zeros(args.num_envs).to(device)
+    rl_total_steps = (args.num_iterations - args.num_random_iterations) * args.batch_size
+
+    for iteration in range(1, args.num_iterations + 1):
+        rl_iteration = iteration - args.num_random_iterations  # <= 0 while the initial policy collects labels
+        log_now = iteration % args.log_interval == 0 or iteration == args.num_iterations
+        if args.anneal_lr and rl_iteration > 0:
+            frac = 1.0 - (rl_iteration - 1.0) * args.batch_size / max(args.anneal_lr_timesteps, rl_total_steps)
+            optimizer.param_groups[0]["lr"] = frac * args.learning_rate
+
+        for step in range(args.num_steps):
+            global_step += args.num_envs
+            obs[step], dones[step] = next_obs, next_done
+
+            # ALGO LOGIC: action logic
+            with torch.no_grad():
+                action, _, _, value = agent.get_action_and_value(next_obs)
+                values[step] = value.flatten()
+            actions[step] = action
+
+            # TRY NOT TO MODIFY: execute the game and log data.
+            next_obs, reward, terminated, truncated, infos = envs.step(action.cpu().numpy())
+            next_obs = torch.tensor(next_obs, device=device)
+            # always 0 in preference mode: ContinuousEpisode hides every end, and life losses never are one
+            next_done = torch.tensor(np.logical_or(terminated, truncated), dtype=torch.float32, device=device)
+            true_rewards[step] = torch.tensor(reward, device=device)
+            final_info = infos.get("final_info", infos)  # SAME_STEP autoreset moves a finished game's info here
+            ended = final_info.get("_episode", np.zeros(args.num_envs, dtype=bool))
+            episode_ends[step] = torch.tensor(ended, dtype=torch.float32, device=device)
+            for i in np.flatnonzero(ended):
+                print(f"global_step={global_step}, episodic_return={final_info['episode']['r'][i]:.1f}")
+                writer.add_scalar("charts/episodic_return", final_info["episode"]["r"][i], global_step)
+                writer.add_scalar("charts/episodic_length", final_info["episode"]["l"][i], global_step)  # frames
+
+        # PREFERENCES: ask the teacher for the labels the schedule wants now, refit the reward, relabel the rollout
+        if preferences:
+            pool.add(obs, true_rewards, episode_ends)
+            if rl_iteration >= 0:
+                wanted = labels_wanted(
+                    rl_iteration * args.batch_size, rl_total_steps, args.num_labels, args.initial_labels,
+                    args.label_schedule_horizon,
+                )  # fmt: skip
+                num_new = wanted - db.num_added
+                if num_new > 0:
+                    candidates = pool.sample_pairs(num_new * args.candidate_multiplier)
+                    picked = pick_queries(
+                        reward_ensemble, pool, candidates, num_new, args.query_selection, args.reward_batch_size,
+                        device,
+                    )  # fmt: skip
+                    seg_frames, seg_rewards, seg_ends = pool.segments(candidates[picked])
+                    true_segment_returns = oracle_returns(seg_rewards, seg_ends, end_penalty)
+                    labels = oracle_label(true_segment_returns)
+                    db.add(seg_frames, labels, true_segment_returns)
+                    writer.add_scalar("reward/labels", db.num_added, global_step)
+                # pre-training before RL: epochs over the initial labels; later one epoch whenever enough accrued
+                num_updates = math.ceil(len(db) / args.reward_batch_size)
+                if rl_iteration == 0:
+                    rounds = args.pretrain_epochs
+                else:
+                    reward_credit += args.batch_size * args.reward_pairs_per_step
+                    rounds = int(reward_credit // (num_updates * args.reward_batch_size))
+                    reward_credit -= rounds * num_updates * args.reward_batch_size
+                for epoch in range(1, rounds + 1):
+                    l2_coef, train_loss, val_loss, val_accuracy = train_reward_ensemble(
+                        reward_ensemble, reward_optimizer, db, l2_coef, num_updates, args.reward_batch_size,
+                        args.label_noise, device,
+                    )  # fmt: skip
+                    if rl_iteration == 0 and (epoch % 10 == 0 or epoch == rounds):
+                        print(f"reward pre-training: epoch {epoch}/{rounds}, val_accuracy={val_accuracy.mean():.3f}")
+                if rounds > 0 or rl_iteration == 0:
+                    norm_frames = pool.segments(pool.sample_pairs(math.ceil(args.reward_norm_segments / 2)))[0]
+                    reward_ensemble.fit_normalization(stack_frames(norm_frames).to(device))
+                    writer.add_scalar("reward/train_loss", train_loss.mean().item(), global_step)
+                    writer.add_scalar("reward/val_loss", val_loss.mean().item(), global_step)
+                    writer.add_scalar("reward/val_accuracy", val_accuracy.mean().item(), global_step)
+                    writer.add_scalar("reward/l2_coef", l2_coef.mean().item(), global_step)
+            if rl_iteration <= 0:  # the initial policy only collects experience for the first labels
+                if log_now or rl_iteration == 0:
+                    sps = int(global_step / (time.time() - start_time))
+                    print(f"global_step={global_step}, random-policy phase, labels={db.num_added}, SPS={sps}")
+                continue
+            reward_ensemble.eval()
+            with torch.no_grad():
+                rewards = args.reward_std * reward_ensemble(obs)
+            logged_rewards.append(rewards.flatten()), logged_true_rewards.append(true_rewards.flatten().clone())
+            if log_now and torch.cat(logged_true_rewards).std() > 0:  # undefined while the score stands still
+                correlation = torch.corrcoef(torch.stack([torch.cat(logged_rewards), torch.cat(logged_true_rewards)]))
+                writer.add_scalar("reward/true_reward_correlation", correlation[0, 1].item(), global_step)
+                logged_rewards, logged_true_rewards = [], []
+            step_rewards = rewards.cpu().numpy()
+            for step, step_ends in enumerate(episode_ends.cpu().numpy()):
+                learned_return += step_rewards[step]
+                for i in np.flatnonzero(step_ends):
+                    writer.add_scalar("charts/learned_return", learned_return[i], global_step)
+                    learned_return[i] = 0.0
+        else:
+            rewards = torch.sign(true_rewards)  # the baseline: clipped score, as Mnih et al. (2015)
+
+        # bootstrap value if not done
+        with torch.no_grad():
+            next_value = agent.get_value(next_obs).reshape(1, -1)
+            advantages = torch.zeros_like(rewards).to(device)
+            lastgaelam = 0
+            for t in reversed(range(args.num_steps)):
+                if t == args.num_steps - 1:
+                    nextnonterminal = 1.0 - next_done
+                    nextvalues = next_value
+                else:
+                    nextnonterminal = 1.0 - dones[t + 1]
+                    nextvalues = values[t + 1]
+                delta = rewards[t] + args.gamma * nextvalues * nextnonterminal - values[t]
+                advantages[t] = lastgaelam = delta + args.gamma * args.gae_lambda * nextnonterminal * lastgaelam
+            returns = advantages + values
+
+        # flatten the batch
+        b_obs = obs.reshape((-1,) + obs_shape)
+        b_actions = actions.reshape(-1)
+        b_advantages = advantages.reshape(-1)
+        b_returns = returns.reshape(-1)
+        b_values = values.reshape(-1)
+
+        # Optimizing the policy and value network: one A2C step on the whole rollout
+        _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_obs, b_actions)
+        pg_loss = -(b_advantages * newlogprob).mean()
+        v_loss = ((newvalue.view(-1) - b_returns) ** 2).mean()
+        entropy_loss = entropy.mean()
+        loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef
+
+        optimizer.zero_grad()
+        loss.backward()
+        nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+        optimizer.step()
+
+        if not log_now:
+            continue
+        y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
+        var_y = np.var(y_true)
+        explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
+
+        # TRY NOT TO MODIFY: record rewards for plotting purposes
+        writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
+        writer.add_scalar("losses/value_loss", v_loss.item(), global_step)
+        writer.add_scalar("losses/policy_loss", pg_loss.item(), global_step)
+        writer.add_scalar("losses/entropy", entropy_loss.item(), global_step)
+        writer.add_scalar("losses/explained_variance", explained_var, global_step)
+        sps = int(global_step / (time.time() - start_time))
+        labels = f", labels={db.num_added}, reward_val_accuracy={val_accuracy.mean().item():.3f}" if preferences else ""
+        print(f"global_step={global_step}, SPS={sps}{labels}")
+        writer.add_scalar("charts/SPS", sps, global_step)
+
+    if args.save_model:
+        model_path = f"runs/{run_name}/{args.exp_name}.cleanrl_model"
+        checkpoint = {"args": vars(args), "agent": agent.state_dict()}
+        if preferences:
+            checkpoint.update(reward_ensemble=reward_ensemble.state_dict(), preferences=db.state_dict())
+        torch.save(checkpoint, model_path)
+        print(f"model saved to {model_path}")
+
+    envs.close()
+    writer.close()
