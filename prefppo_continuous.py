@@ -299,7 +299,10 @@ class RewardEnsemble(nn.Module):
 
     def forward(self, obs, actions):
         """The reward given to PPO: members normalised on their own, averaged, normalised again (Sec. 2.2.3)."""
-        members = self.member_rewards(obs, actions).movedim(0, -1)
+        return self.normalize(self.member_rewards(obs, actions))
+
+    def normalize(self, members):
+        members = members.movedim(0, -1)
         return (((members - self.member_mean) / self.member_std).mean(-1) - self.reward_mean) / self.reward_std
 
     @torch.no_grad()
@@ -309,7 +312,7 @@ class RewardEnsemble(nn.Module):
         members = self.member_rewards(obs, actions).flatten(1)
         self.member_mean, self.member_std = members.mean(1), members.std(1).clamp_min(1e-8)
         self.reward_mean.zero_(), self.reward_std.fill_(1.0)
-        reward = self(obs, actions)
+        reward = self.normalize(members)
         self.reward_mean, self.reward_std = reward.mean(), reward.std().clamp_min(1e-8)
 
     def l2_penalty(self):
