@@ -182,27 +182,22 @@ def check_args(args: Args) -> None:
 # ---------------------------------------------------------------------------------------------------------------
 # Environment
 # ---------------------------------------------------------------------------------------------------------------
-# rl-teacher's per-task reward for fixed-horizon episodes (rl_teacher/envs.py, by one of the paper's authors): control
-# costs dropped, since a rater cannot see torques, and a height term instead of termination, so lying down costs.
-TEACHER_REWARD = {
-    "Hopper": lambda info, qpos: info["reward_forward"] + qpos[1] - 1,
-    "Walker2d": lambda info, qpos: info["reward_forward"] + qpos[1] - 2,
-    "HalfCheetah": lambda info, qpos: info["reward_forward"],
-    "Swimmer": lambda info, qpos: info["reward_forward"],
-    "Ant": lambda info, qpos: info["reward_forward"] + qpos[2] - 1.2,
-    "Reacher": lambda info, qpos: info["reward_dist"],
-}
+# What the oracle sees of the task in fixed-horizon episodes: rl-teacher's reward terms (rl_teacher/envs.py, by one of
+# the paper's authors) without control costs, which a rater cannot see.
+TEACHER_REWARD = {"Hopper": "reward_forward", "Walker2d": "reward_forward", "Ant": "reward_forward",
+                  "HalfCheetah": "reward_forward", "Swimmer": "reward_forward", "Reacher": "reward_dist"}  # fmt: skip
 
 
 class FixedHorizon(gym.Wrapper):
     """With `fixed_horizon`: hides termination from the learner and the reward model (App. A: a done signal leaks
-    reward information) and pays TEACHER_REWARD, the reward the oracle judges by. Always reports the return the
-    *standard* env would have given, for evaluation against published PPO numbers."""
+    reward information) and pays the reward the oracle judges by, where being unhealthy is penalised instead.
+    Always reports the return the *standard* env would have given, for evaluation against published PPO numbers."""
 
     def __init__(self, env: gym.Env, fixed_horizon: bool):
         super().__init__(env)
         self.fixed_horizon = fixed_horizon
         self.teacher_reward = TEACHER_REWARD.get(env.spec.name) if fixed_horizon else None
+        self.healthy_reward = getattr(env.unwrapped, "_healthy_reward", 0.0)
 
     def reset(self, **kwargs):
         self.standard_return, self.standard_length, self.standard_done = 0.0, 0, False
@@ -211,13 +206,15 @@ class FixedHorizon(gym.Wrapper):
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
+        # v5 envs built with terminate_when_unhealthy=False still know when the standard env would have ended.
+        healthy = getattr(self.env.unwrapped, "is_healthy", True)
         if not self.standard_done:
             self.standard_return += float(reward)
             self.standard_length += 1
-            # v5 envs built with terminate_when_unhealthy=False still know when the standard env would have ended.
-            self.standard_done = terminated or not getattr(self.env.unwrapped, "is_healthy", True)
+            self.standard_done = terminated or not healthy
         if self.teacher_reward is not None:
-            reward = self.teacher_reward(info, self.env.unwrapped.data.qpos)
+            # instead of termination, a state where the standard env would have ended costs its healthy bonus
+            reward = info[self.teacher_reward] + (self.healthy_reward if healthy else -self.healthy_reward)
         self.training_return += float(reward)
         if self.fixed_horizon:
             terminated = False

@@ -141,8 +141,9 @@ def test_training_env_never_terminates_and_reports_the_standard_return():
     for t, action in enumerate(actions):
         _, reward, terminated, truncated, info = env.step(action)
         fixed_return += reward
-        # rl-teacher's Hopper reward: forward progress plus (height - 1), no control cost, no healthy bonus
-        assert reward == pytest.approx(info["reward_forward"] + env.unwrapped.data.qpos[1] - 1)
+        # the oracle's Hopper reward: forward progress, no control cost, +1 while healthy, -1 where it would have ended
+        healthy_term = 1.0 if env.unwrapped.is_healthy else -1.0
+        assert reward == pytest.approx(info["reward_forward"] + healthy_term)
         assert not terminated
         assert truncated == (t == 999)
     fixed_info = info
@@ -160,7 +161,7 @@ def test_training_env_never_terminates_and_reports_the_standard_return():
     assert fixed_info["standard_length"] == length
     assert fixed_info["standard_return"] == pytest.approx(standard_return, rel=1e-9)
     assert fixed_info["training_return"] == pytest.approx(fixed_return, rel=1e-9)
-    assert fixed_return < -300  # lying on the ground for most of the episode costs about 0.7 per step
+    assert fixed_return < -800  # lying on the ground for most of the episode costs 1 per step
 
 
 @pytest.mark.parametrize(
