@@ -161,7 +161,7 @@ def test_training_env_never_terminates_and_reports_the_standard_return():
     assert fixed_info["standard_length"] == length
     assert fixed_info["standard_return"] == pytest.approx(standard_return, rel=1e-9)
     assert fixed_info["training_return"] == pytest.approx(fixed_return, rel=1e-9)
-    assert fixed_return < -800  # lying on the ground for most of the episode costs 1 per step
+    assert fixed_return < -500  # lying on the ground for most of the episode costs 1 per step, less what it crawls
 
 
 @pytest.mark.parametrize(
