@@ -9,7 +9,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import REPO, scalars
+from conftest import REPO, assert_one_line_error, scalars
 
 from prefa2c_atari import (
     SCORE_ROWS,
@@ -265,8 +265,4 @@ def test_true_reward_baseline_run(run_script, tmp_path):
     ],
 )
 def test_bad_input_gives_one_line_error(run_script, flags, message):
-    proc = run_script("prefa2c_atari.py", *flags, check=False, timeout=120)
-    assert proc.returncode != 0
-    assert "Traceback" not in proc.stderr
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], proc.stderr
+    assert_one_line_error(run_script("prefa2c_atari.py", *flags, check=False, timeout=120), message)

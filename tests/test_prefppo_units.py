@@ -6,6 +6,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from conftest import assert_one_line_error
 
 from prefppo_continuous import (
     Args,
@@ -176,11 +177,7 @@ def test_training_env_never_terminates_and_reports_the_standard_return():
     ],
 )
 def test_bad_input_gives_one_line_error(run_script, flags, message):
-    proc = run_script("prefppo_continuous.py", *flags, check=False, timeout=120)
-    assert proc.returncode != 0
-    assert "Traceback" not in proc.stderr
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], proc.stderr
+    assert_one_line_error(run_script("prefppo_continuous.py", *flags, check=False, timeout=120), message)
 
 
 def test_default_segment_length_follows_the_table():
