@@ -81,7 +81,7 @@ class Args:
     reward_source: Literal["pref", "env"] = "pref"
     """`pref`: PPO on the reward learned from preferences; `env`: plain PPO on the env's true reward (the baseline)"""
     fixed_horizon: bool | None = None
-    """fixed-horizon episodes with rl-teacher's reward, no termination (App. A); default: on for `pref` only"""
+    """fixed-horizon episodes, unhealthy states penalised instead of ended (App. A); default: on for `pref` only"""
     num_labels: int = 1400
     """the label budget: preference queries answered over the whole run"""
     segment_length: int | None = None
@@ -304,13 +304,14 @@ class RewardEnsemble(nn.Module):
 
     @torch.no_grad()
     def fit_normalization(self, obs, actions):
-        """Sets every member, and their mean, to zero mean and unit std on the given steps."""
+        """Sets every member, and their mean, to zero mean and unit std on the given steps; returns their reward."""
         self.eval()
         members = self.member_rewards(obs, actions).flatten(1)
         self.member_mean, self.member_std = members.mean(1), members.std(1).clamp_min(1e-8)
         self.reward_mean.zero_(), self.reward_std.fill_(1.0)
         reward = self.normalize(members)
         self.reward_mean, self.reward_std = reward.mean(), reward.std().clamp_min(1e-8)
+        return ((reward - self.reward_mean) / self.reward_std).reshape(obs.shape[:-1])
 
     def l2_penalty(self):
         """Sum of squared weights, per member: (K,)."""
@@ -637,7 +638,7 @@ if __name__ == "__main__":
                         reward_ensemble, reward_optimizer, db, l2_coef, num_updates, args.reward_batch_size,
                         args.label_noise, device,
                     )  # fmt: skip
-                reward_ensemble.fit_normalization(raw_obs, executed_actions)
+                rewards = reward_ensemble.fit_normalization(raw_obs, executed_actions)  # the rollout, relabelled
                 writer.add_scalar("reward/labels", len(db), global_step)
                 writer.add_scalar("reward/train_loss", train_loss.mean().item(), global_step)
                 writer.add_scalar("reward/val_loss", val_loss.mean().item(), global_step)
@@ -647,9 +648,6 @@ if __name__ == "__main__":
                 sps = int(global_step / (time.time() - start_time))
                 print(f"global_step={global_step}, random-policy phase, SPS={sps}")
                 continue
-            reward_ensemble.eval()
-            with torch.no_grad():
-                rewards = reward_ensemble(raw_obs, executed_actions)
             correlation = torch.corrcoef(torch.stack([rewards.flatten(), true_rewards.flatten()]))[0, 1]
             writer.add_scalar("reward/true_reward_correlation", correlation.item(), global_step)
         else:
