@@ -111,6 +111,20 @@ class Args:
     reward_learning_rate: float = 3e-4
     """Adam learning rate of the reward ensemble"""
 
+    # Simulated teachers of B-Pref (Lee et al. 2021): a preset, and overrides of its parameters
+    teacher: Literal["oracle", "stoc", "mistake", "skip", "equal", "myopic"] = "oracle"
+    """who answers the queries: the paper's oracle (the higher true return wins) or a B-Pref preset, see TEACHERS"""
+    teacher_beta: float | None = None
+    """rationality: labels drawn with P[first] = sigmoid(beta (R1 - R2)); inf always picks the better (None: preset)"""
+    teacher_gamma: float | None = None
+    """myopia: step t of an L-step segment weighs gamma^(L-1-t) in the teacher's return (None: preset)"""
+    teacher_eps: float | None = None
+    """mistake: chance that the teacher's label is flipped (None: preset)"""
+    teacher_skip: float | None = None
+    """skip: queries with both returns below this fraction of a typical segment return are dropped (None: preset)"""
+    teacher_equal: float | None = None
+    """equal: returns closer than this fraction of a typical segment return are labelled 0.5 (None: preset)"""
+
     # to be filled in runtime
     batch_size: int = 0
     """the batch size (computed in runtime)"""
@@ -160,6 +174,16 @@ def check_args(args: Args) -> None:
         fail(f"--ensemble-size must be at least 1, got {args.ensemble_size}")
     if not 0 <= args.label_noise < 1:
         fail(f"--label-noise must be in [0, 1), got {args.label_noise}")
+    for name, value in TEACHERS.get(args.teacher, ORACLE).items():  # the preset fills the parameters not given
+        if getattr(args, f"teacher_{name}") is None:
+            setattr(args, f"teacher_{name}", value)
+    if not (args.teacher_beta > 0 and 0 < args.teacher_gamma <= 1 and 0 <= args.teacher_eps <= 1):
+        fail(
+            f"teacher parameters out of range: --teacher-beta {args.teacher_beta} must be > 0, --teacher-gamma "
+            f"{args.teacher_gamma} in (0, 1], --teacher-eps {args.teacher_eps} in [0, 1]"
+        )
+    if min(args.teacher_skip, args.teacher_equal) < 0:
+        fail(f"--teacher-skip {args.teacher_skip} and --teacher-equal {args.teacher_equal} must be >= 0")
     if args.segment_length is None:
         args.segment_length = SEGMENT_LENGTH.get(args.env_id.split("-")[0], min(60, round(1.5 / dt)))
     horizon = spec.max_episode_steps or math.inf
@@ -415,6 +439,11 @@ class SegmentPool:
         starts = (ends_inside == 0).nonzero()  # (m, 2): step, env
         self.rollouts.append((raw_obs.cpu(), actions.cpu(), true_rewards.cpu(), starts.cpu()))
 
+    def typical_return(self) -> float:
+        """The true return of a segment at the pool's mean reward per step: B-Pref's scale for the skip and equal
+        thresholds (its mean episode return x L / episode length, the same in fixed-horizon episodes)."""
+        return torch.cat([rewards.flatten() for _, _, rewards, _ in self.rollouts]).mean().item() * self.segment_length
+
     def sample_pairs(self, num_pairs: int):
         """Uniform over valid segments of the pool: obs (n, 2, L, D), actions (n, 2, L, A), true rewards (n, 2, L)."""
         obs, actions, rewards, starts = zip(*self.rollouts, strict=True)
@@ -455,6 +484,58 @@ def oracle_label(true_returns):
     """The paper's synthetic teacher: prefers the segment with the higher true return; equal returns give 0.5.
     true_returns: (n, 2); returns mu = P(first preferred), (n,)."""
     return (torch.sign(true_returns[:, 0] - true_returns[:, 1]) + 1) / 2
+
+
+# B-Pref's simulated teachers (Lee et al. 2021, Sec. 3.2), as the parameters of `bpref_label`: rationality beta (inf:
+# deterministic), myopia gamma, mistake eps, and the skip and equal thresholds as fractions of a typical segment return.
+ORACLE = {"beta": math.inf, "gamma": 1.0, "eps": 0.0, "skip": 0.0, "equal": 0.0}
+TEACHERS = {
+    "oracle": ORACLE,
+    "stoc": {**ORACLE, "beta": 1.0},
+    "mistake": {**ORACLE, "eps": 0.1},
+    "skip": {**ORACLE, "skip": 0.1},
+    "equal": {**ORACLE, "equal": 0.1},
+    "myopic": {**ORACLE, "gamma": 0.9},
+}
+
+
+def bpref_label(seg_rewards, typical_return, beta, gamma, eps, skip, equal):
+    """B-Pref's simulated teacher (Lee et al. 2021) on the true per-step rewards of the pairs, (n, 2, L), in its order:
+    skip, equal, myopia, rationality, mistake. With the oracle's parameters it is `oracle_label` and draws no random
+    numbers. Returns mu = P(first preferred) of the answered queries, and which of the n were answered (not skipped)."""
+    returns = seg_rewards.sum(-1)
+    # B-Pref's thresholds: the fraction times a typical segment's return; a threshold <= 0 skips nothing
+    skip_threshold, equal_threshold = skip * typical_return, equal * typical_return
+    answered = returns.max(1).values > skip_threshold if skip_threshold > 0 else torch.ones(len(returns), dtype=bool)
+    equally_good = (returns[:, 0] - returns[:, 1]).abs() < equal_threshold  # on the undiscounted returns, as B-Pref
+    if gamma < 1:  # the myopic teacher weighs recent steps more: the last step 1, the first gamma^(L-1)
+        steps = seg_rewards.shape[-1]
+        returns = (seg_rewards * gamma ** torch.arange(steps - 1, -1, -1, dtype=seg_rewards.dtype)).sum(-1)
+    if math.isinf(beta):
+        mu = oracle_label(returns)
+    else:  # a Bradley-Terry rater: the better segment wins more often the larger the gap
+        mu = torch.bernoulli(torch.sigmoid(beta * (returns[:, 0] - returns[:, 1])))
+    if eps > 0:
+        mu = torch.where(torch.rand(len(mu)) < eps, 1 - mu, mu)
+    mu = torch.where(equally_good, 0.5, mu)
+    return mu[answered], answered
+
+
+def ask_teacher(args, reward_ensemble, db, pool, num_queries, device):
+    """One round of queries: candidates cut from the pool, the picker's choice, the teacher's labels into D (skipped
+    queries are dropped, Sec. 2.2: "can't tell"). Returns the number asked, skipped ones too (B-Pref counts them)."""
+    cand_obs, cand_actions, cand_rewards = pool.sample_pairs(num_queries * args.candidate_multiplier)
+    picked = pick_queries(
+        reward_ensemble, cand_obs.to(device), cand_actions.to(device), num_queries, args.query_selection
+    )
+    seg_rewards = cand_rewards[picked]
+    mu, answered = bpref_label(
+        seg_rewards, pool.typical_return(), args.teacher_beta, args.teacher_gamma, args.teacher_eps, args.teacher_skip,
+        args.teacher_equal,
+    )  # fmt: skip
+    if answered.any():
+        db.add(cand_obs[picked][answered], cand_actions[picked][answered], mu, seg_rewards.sum(-1)[answered])
+    return len(picked)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -559,6 +640,8 @@ if __name__ == "__main__":
         l2_coef = torch.full((args.ensemble_size,), args.reward_l2, device=device)
         db = PreferenceDB(args.num_labels, args.segment_length, obs_dim, act_dim, args.ensemble_size)
         pool = SegmentPool(args.num_random_iterations, args.segment_length)
+        num_asked = 0  # queries put to the teacher: the budget counts skipped ones too (B-Pref)
+        train_loss = val_loss = val_accuracy = torch.full((args.ensemble_size,), math.nan)
 
     # ALGO Logic: Storage setup
     obs = torch.zeros((args.num_steps, args.num_envs, obs_dim)).to(device)
@@ -622,24 +705,19 @@ if __name__ == "__main__":
                     rl_iteration * args.batch_size, rl_total_steps, args.num_labels, args.initial_label_fraction,
                     args.label_schedule_horizon,
                 )  # fmt: skip
-                num_new = wanted - len(db)
-                if num_new > 0:
-                    cand_obs, cand_actions, cand_rewards = pool.sample_pairs(num_new * args.candidate_multiplier)
-                    picked = pick_queries(
-                        reward_ensemble, cand_obs.to(device), cand_actions.to(device), num_new, args.query_selection
-                    )
-                    true_segment_returns = cand_rewards[picked].sum(-1)
-                    labels = oracle_label(true_segment_returns)
-                    db.add(cand_obs[picked], cand_actions[picked], labels, true_segment_returns)
+                if wanted > num_asked:
+                    num_asked += ask_teacher(args, reward_ensemble, db, pool, wanted - num_asked, device)
                 # pre-training before RL: epochs over the initial labels; later a few updates per rollout
                 rounds = [math.ceil(len(db) / args.reward_batch_size)] * args.pretrain_epochs
-                for num_updates in rounds if rl_iteration == 0 else [args.reward_updates]:
+                rounds = rounds if rl_iteration == 0 else [args.reward_updates]
+                for num_updates in rounds if len(db) else []:  # a skipping teacher may have left D empty
                     l2_coef, train_loss, val_loss, val_accuracy = train_reward_ensemble(
                         reward_ensemble, reward_optimizer, db, l2_coef, num_updates, args.reward_batch_size,
                         args.label_noise, device,
                     )  # fmt: skip
                 rewards = reward_ensemble.fit_normalization(raw_obs, executed_actions)  # the rollout, relabelled
                 writer.add_scalar("reward/labels", len(db), global_step)
+                writer.add_scalar("reward/queries", num_asked, global_step)
                 writer.add_scalar("reward/train_loss", train_loss.mean().item(), global_step)
                 writer.add_scalar("reward/val_loss", val_loss.mean().item(), global_step)
                 writer.add_scalar("reward/val_accuracy", val_accuracy.mean().item(), global_step)
