@@ -94,10 +94,13 @@ class Args:
     """initial L2 coefficient, then adapted to keep validation loss in [1.1, 1.5] x training loss (0 turns L2 off)"""
     label_noise: float = 0.1
     """assumed chance that the teacher answers uniformly at random: P' = (1 - noise) P + noise / 2 (0 turns it off)"""
-    query_selection: Literal["disagreement", "random"] = "disagreement"
-    """`disagreement`: ask the pairs whose predicted preference varies most across the ensemble; `random`: any"""
+    query_selection: Literal["disagreement", "random", "diverse"] = "disagreement"
+    """`disagreement`: ask the pairs whose predicted preference varies most across the ensemble; `random`: any;
+    `diverse`: of the most disputed pairs, a batch spread over state space (k-center, as B-Pref's kcenter_disagree)"""
     candidate_multiplier: int = 10
-    """candidate pairs sampled per query asked, for the disagreement picker"""
+    """candidate pairs sampled per query asked, for the disagreement and diverse pickers"""
+    diverse_multiplier: int = 5
+    """with `diverse`: the top-variance pairs kept per query asked, from which k-center picks (B-Pref: half of them)"""
     initial_label_fraction: float = 0.25
     """share of the budget labelled on rollouts of the randomly initialised policy, before RL starts"""
     label_schedule_horizon: float = 2e6
@@ -184,6 +187,11 @@ def check_args(args: Args) -> None:
         )
     if min(args.teacher_skip, args.teacher_equal) < 0:
         fail(f"--teacher-skip {args.teacher_skip} and --teacher-equal {args.teacher_equal} must be >= 0")
+    if args.query_selection == "diverse" and not 1 <= args.diverse_multiplier <= args.candidate_multiplier:
+        fail(
+            f"--diverse-multiplier {args.diverse_multiplier} must be between 1 and --candidate-multiplier "
+            f"{args.candidate_multiplier}: the pairs it keeps are taken from the candidates"
+        )
     if args.segment_length is None:
         args.segment_length = SEGMENT_LENGTH.get(args.env_id.split("-")[0], min(60, round(1.5 / dt)))
     horizon = spec.max_episode_steps or math.inf
@@ -457,16 +465,41 @@ class SegmentPool:
                 rewards[rollout, steps, env].view(pair))  # fmt: skip
 
 
-def pick_queries(reward_ensemble, seg_obs, seg_actions, num_queries, query_selection):
+def pick_queries(
+    reward_ensemble, seg_obs, seg_actions, num_queries, query_selection, diverse_multiplier=1, asked_obs=None
+):
     """Indices of the candidate pairs to ask: those whose predicted P[first preferred] varies most across the
-    ensemble (Sec. 2.2.4), or the first ones, since candidates are already drawn at random."""
+    ensemble (Sec. 2.2.4), or the first ones, since candidates are already drawn at random. `diverse` keeps the
+    diverse_multiplier x num_queries most disputed pairs, then picks the batch from them by k-center, away from each
+    other and from the pairs already asked (`asked_obs`, (m, 2, L, D)), so that it covers more of state space."""
     if query_selection == "random":
         return torch.arange(num_queries)
     reward_ensemble.eval()
     with torch.no_grad():
         returns = reward_ensemble.segment_returns(seg_obs, seg_actions)
         p_first = torch.sigmoid(returns[..., 0] - returns[..., 1])  # (K, n)
-    return p_first.var(0, unbiased=False).topk(num_queries).indices.cpu()
+    variance = p_first.var(0, unbiased=False)
+    if query_selection == "disagreement":
+        return variance.topk(num_queries).indices.cpu()
+    disputed = variance.topk(min(len(variance), diverse_multiplier * num_queries)).indices  # most disputed first
+    # a pair's features: both segments' states, each observation dimension scaled by its std over the candidates
+    scale = seg_obs[disputed].flatten(0, -2).std(0).clamp_min(1e-6)
+    features = (seg_obs[disputed] / scale).flatten(1)
+    asked = (asked_obs.to(seg_obs.device) / scale).flatten(1) if asked_obs is not None else features[:0]
+    return disputed[k_center_greedy(features, num_queries, asked)].cpu()
+
+
+def k_center_greedy(features, num_picks, centers):
+    """Greedy farthest-point selection (k-center, Sener and Savarese 2018, as in B-Pref): each pick is the point
+    farthest, in Euclidean distance, from the centers and the earlier picks; with no centers the first is point 0."""
+    nearest = (
+        torch.cdist(features, centers).min(1).values if len(centers) else features.new_full((len(features),), math.inf)
+    )
+    picks = []
+    for _ in range(min(num_picks, len(features))):
+        picks.append(int(nearest.argmax()))
+        nearest = torch.minimum(nearest, (features - features[picks[-1]]).norm(dim=1))
+    return torch.tensor(picks, dtype=torch.long)
 
 
 def labels_wanted(rl_step: int, rl_total_steps: int, num_labels: int, initial_fraction: float, horizon: float) -> int:
@@ -526,8 +559,9 @@ def ask_teacher(args, reward_ensemble, db, pool, num_queries, device):
     queries are dropped, Sec. 2.2: "can't tell"). Returns the number asked, skipped ones too (B-Pref counts them)."""
     cand_obs, cand_actions, cand_rewards = pool.sample_pairs(num_queries * args.candidate_multiplier)
     picked = pick_queries(
-        reward_ensemble, cand_obs.to(device), cand_actions.to(device), num_queries, args.query_selection
-    )
+        reward_ensemble, cand_obs.to(device), cand_actions.to(device), num_queries, args.query_selection,
+        args.diverse_multiplier, db.obs[: len(db)],
+    )  # fmt: skip
     seg_rewards = cand_rewards[picked]
     mu, answered = bpref_label(
         seg_rewards, pool.typical_return(), args.teacher_beta, args.teacher_gamma, args.teacher_eps, args.teacher_skip,

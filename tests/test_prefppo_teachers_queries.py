@@ -5,9 +5,18 @@ import math
 
 import pytest
 import torch
-from conftest import assert_one_line_error
+from conftest import assert_one_line_error, scalars
 
-from prefppo_continuous import TEACHERS, Args, bpref_label, check_args, oracle_label
+from prefppo_continuous import (
+    TEACHERS,
+    Args,
+    RewardEnsemble,
+    bpref_label,
+    check_args,
+    k_center_greedy,
+    oracle_label,
+    pick_queries,
+)
 
 ORACLE = dict(beta=math.inf, gamma=1.0, eps=0.0, skip=0.0, equal=0.0)
 
@@ -112,3 +121,62 @@ def test_presets_are_b_prefs_and_flags_override_them(preset, changed):
 )
 def test_bad_teacher_flags_give_one_line_error(run_script, flags, message):
     assert_one_line_error(run_script("prefppo_continuous.py", *flags, check=False, timeout=120), message)
+
+
+def constructed_ensemble(slopes, obs_dim):
+    """Member k's reward is slopes[k] * obs[0] for positive obs[0], whatever the other dimensions, set by hand."""
+    ensemble = RewardEnsemble(obs_dim=obs_dim, act_dim=1, ensemble_size=len(slopes), dropout=0.0)
+    with torch.no_grad():
+        first, second, last = (layer for layer in ensemble.net if hasattr(layer, "weight"))
+        for layer in (first, second, last):
+            layer.weight.zero_(), layer.bias.zero_()
+        first.weight[:, 0, 0] = second.weight[:, 0, 0] = 1.0
+        last.weight[:, 0, 0] = torch.tensor(slopes)
+    return ensemble
+
+
+def test_diverse_picker_spreads_the_batch_where_disagreement_picks_a_cluster():
+    """60 candidate pairs: 20 with the largest disagreement, all at one place (obs[1] = 0); 20 disputed nearly as
+    much, spread over obs[1] in [-10, 10]; 20 undisputed (equal segments), spread too."""
+    torch.manual_seed(0)
+    ensemble = constructed_ensemble([1.0, -1.0, 0.0], obs_dim=2)  # disagreement grows with the gap in summed obs[0]
+    length, groups = 5, 20
+    gap = torch.cat([torch.full((groups,), 1.0), torch.full((groups,), 0.8), torch.zeros(groups)])
+    place = torch.cat([torch.randn(groups) * 0.01, torch.rand(2 * groups) * 20 - 10])
+    seg_obs = torch.ones(3 * groups, 2, length, 2)
+    seg_obs[:, 0, :, 0] += (gap / length).unsqueeze(1)  # the first segment's summed obs[0] is larger by `gap`
+    seg_obs[..., 1] = place.view(-1, 1, 1)
+    seg_actions = torch.zeros(3 * groups, 2, length, 1)
+
+    def spread(picked):  # the smallest distance in obs[1] between two picked pairs
+        places = place[picked]
+        return (places.view(-1, 1) - places.view(1, -1)).abs().add(torch.eye(len(places)) * 1e9).min().item()
+
+    disagreement = pick_queries(ensemble, seg_obs, seg_actions, 5, "disagreement")
+    diverse = pick_queries(ensemble, seg_obs, seg_actions, 5, "diverse", diverse_multiplier=8)
+    assert (disagreement < groups).all()  # all five from the cluster ...
+    assert spread(disagreement) < 0.05  # ... within 0.05 of each other
+    assert (diverse < 2 * groups).all()  # all five disputed: from the top 40 of 60 by variance
+    assert (diverse < groups).sum() == 1 and diverse[0] < groups  # one from the cluster: the first, most disputed
+    assert spread(diverse) > 2.0, place[diverse]  # the others spread out: 5 picks over an interval of 20
+    # pairs already asked count as centers: with one at every cluster pair, no new pick comes from the cluster
+    diverse = pick_queries(ensemble, seg_obs, seg_actions, 5, "diverse", 8, asked_obs=seg_obs[:groups])
+    assert (diverse >= groups).all() and (diverse < 2 * groups).all()
+
+
+def test_k_center_picks_the_farthest_point_each_time():
+    points = torch.tensor([[0.0], [1.0], [10.0], [4.0], [6.5]])
+    assert k_center_greedy(points, 3, points[:0]).tolist() == [0, 2, 3]  # 0, then 10, then 4 (4 from 0, 3.5 from 10)
+    assert k_center_greedy(points, 2, torch.tensor([[10.0]])).tolist() == [0, 3]  # 10 is taken already
+
+
+TINY = ["--env-id", "HalfCheetah-v5", "--total-timesteps", "3072", "--num-steps", "512", "--num-minibatches", "4",
+        "--update-epochs", "2", "--eval-episodes", "0", "--pretrain-epochs", "2"]  # fmt: skip
+
+
+def test_diverse_queries_and_a_skipping_teacher_run(run_script, tmp_path):
+    run_script("prefppo_continuous.py", *TINY, "--num-labels", "12", "--query-selection", "diverse", "--teacher",
+               "skip", "--teacher-skip", "5")  # fmt: skip
+    logged = scalars(next((tmp_path / "runs").iterdir()))
+    assert logged["reward/queries"][-1] == 12  # the whole budget is asked ...
+    assert logged["reward/labels"][-1] < 12  # ... and the skipped ones are not in D (9 of 12 kept, seed 1)
