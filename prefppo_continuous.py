@@ -113,6 +113,8 @@ class Args:
     """labelled pairs per reward-model minibatch"""
     reward_learning_rate: float = 3e-4
     """Adam learning rate of the reward ensemble"""
+    reward_loss: Literal["comparison", "regression"] = "comparison"
+    """`comparison`: Bradley-Terry on the labels; `regression`: MSE to the segments' true returns (Sec. 3.3 "target")"""
 
     # Simulated teachers of B-Pref (Lee et al. 2021): a preset, and overrides of its parameters
     teacher: Literal["oracle", "stoc", "mistake", "skip", "equal", "myopic"] = "oracle"
@@ -187,6 +189,10 @@ def check_args(args: Args) -> None:
         )
     if min(args.teacher_skip, args.teacher_equal) < 0:
         fail(f"--teacher-skip {args.teacher_skip} and --teacher-equal {args.teacher_equal} must be >= 0")
+    if args.reward_loss == "regression" and any(getattr(args, f"teacher_{k}") != v for k, v in ORACLE.items()):
+        fail("--reward-loss regression fits the true segment returns, which only the oracle teacher gives")
+    if not 0 < args.initial_label_fraction <= 1:
+        fail(f"--initial-label-fraction must be in (0, 1] (1: all labels before RL), got {args.initial_label_fraction}")
     if args.query_selection == "diverse" and not 1 <= args.diverse_multiplier <= args.candidate_multiplier:
         fail(
             f"--diverse-multiplier {args.diverse_multiplier} must be between 1 and --candidate-multiplier "
@@ -397,9 +403,12 @@ class PreferenceDB:
                 "true_returns": self.true_returns[:n], "counts": self.counts[:n]}  # fmt: skip
 
 
-def train_reward_ensemble(reward_ensemble, optimizer, db, l2_coef, num_updates, batch_size, label_noise, device):
+def train_reward_ensemble(
+    reward_ensemble, optimizer, db, l2_coef, num_updates, batch_size, label_noise, device, regression=False
+):
     """Minibatches shared by all members in one pass. Each member weights a pair by its bootstrap count, so the
     pairs it holds out (count 0) give its validation loss and accuracy at no extra cost; then L2 adapts (App. A).
+    `regression` fits the segments' true returns by mean squared error instead (Sec. 3.3, "target").
     Returns the new L2 coefficients and, per member, training loss, validation loss and validation accuracy."""
     reward_ensemble.train()
     sums = torch.zeros(6, len(l2_coef), device=device)  # over the round, per member: see `batch_sums`
@@ -407,7 +416,10 @@ def train_reward_ensemble(reward_ensemble, optimizer, db, l2_coef, num_updates, 
         idx = torch.randint(len(db), (batch_size,))
         mu, counts = db.mu[idx].to(device), db.counts[idx].T.to(device)
         returns = reward_ensemble.segment_returns(db.obs[idx].to(device), db.actions[idx].to(device))  # (K, B, 2)
-        loss = preference_loss(returns, mu, label_noise)  # (K, B)
+        if regression:
+            loss = (returns - db.true_returns[idx].to(device)).pow(2).mean(-1)  # (K, B)
+        else:
+            loss = preference_loss(returns, mu, label_noise)  # (K, B)
         train_loss = (loss * counts).sum(1) / counts.sum(1).clamp_min(1)
         optimizer.zero_grad()
         (train_loss + l2_coef * reward_ensemble.l2_penalty()).sum().backward()
@@ -747,7 +759,7 @@ if __name__ == "__main__":
                 for num_updates in rounds if len(db) else []:  # a skipping teacher may have left D empty
                     l2_coef, train_loss, val_loss, val_accuracy = train_reward_ensemble(
                         reward_ensemble, reward_optimizer, db, l2_coef, num_updates, args.reward_batch_size,
-                        args.label_noise, device,
+                        args.label_noise, device, args.reward_loss == "regression",
                     )  # fmt: skip
                 rewards = reward_ensemble.fit_normalization(raw_obs, executed_actions)  # the rollout, relabelled
                 writer.add_scalar("reward/labels", len(db), global_step)

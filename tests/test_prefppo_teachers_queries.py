@@ -10,12 +10,14 @@ from conftest import assert_one_line_error, scalars
 from prefppo_continuous import (
     TEACHERS,
     Args,
+    PreferenceDB,
     RewardEnsemble,
     bpref_label,
     check_args,
     k_center_greedy,
     oracle_label,
     pick_queries,
+    train_reward_ensemble,
 )
 
 ORACLE = dict(beta=math.inf, gamma=1.0, eps=0.0, skip=0.0, equal=0.0)
@@ -180,3 +182,57 @@ def test_diverse_queries_and_a_skipping_teacher_run(run_script, tmp_path):
     logged = scalars(next((tmp_path / "runs").iterdir()))
     assert logged["reward/queries"][-1] == 12  # the whole budget is asked ...
     assert logged["reward/labels"][-1] < 12  # ... and the skipped ones are not in D (9 of 12 kept, seed 1)
+
+
+def constructed_segments(num_pairs, length=10):
+    """Random segments of 2-d observations whose true reward is 2 obs[0] + 1 per step: returns 10 +- 3.7 at L = 10."""
+    obs = torch.rand(num_pairs, 2, length, 2) * 2 - 1
+    return obs, torch.zeros(num_pairs, 2, length, 1), (2 * obs[..., 0] + 1).sum(-1)
+
+
+def fit_constructed(regression):
+    """An ensemble fitted to 400 oracle-labelled pairs; its mean predicted returns on 500 fresh pairs, and theirs."""
+    torch.manual_seed(0)
+    obs, actions, returns = constructed_segments(400)
+    db = PreferenceDB(400, 10, 2, 1, 3)
+    db.add(obs, actions, oracle_label(returns), returns)
+    ensemble = RewardEnsemble(obs_dim=2, act_dim=1, ensemble_size=3, dropout=0.0)
+    optimizer, l2_coef = torch.optim.Adam(ensemble.parameters(), lr=3e-3), torch.full((3,), 1e-3)
+    for _ in range(100):
+        l2_coef, *_ = train_reward_ensemble(ensemble, optimizer, db, l2_coef, 7, 64, 0.1, "cpu", regression)
+    obs, actions, returns = constructed_segments(500)
+    with torch.no_grad():
+        return ensemble.segment_returns(obs, actions).mean(0), returns
+
+
+def test_regression_on_true_returns_fits_them_where_comparisons_fit_only_their_order():
+    for regression in [True, False]:
+        predicted, returns = fit_constructed(regression)
+        rmse = (predicted - returns).pow(2).mean().sqrt().item()
+        order = ((predicted[:, 0] > predicted[:, 1]) == (returns[:, 0] > returns[:, 1])).float().mean().item()
+        assert order > 0.97, (regression, order)  # both rank fresh pairs right: measured 0.998 and 0.99
+        if regression:  # the "target" ablation recovers the returns themselves: RMSE 0.02 for a std of 3.7
+            assert rmse < 0.2, rmse
+        else:  # Bradley-Terry fixes neither offset nor scale: RMSE 18.8
+            assert rmse > 5, rmse
+
+
+def test_sec_3_3_ablations_run(run_script, tmp_path):
+    """No online queries (every label before RL), the "target" regression, segments of length 1, in one run."""
+    run_script("prefppo_continuous.py", *TINY, "--num-labels", "12", "--initial-label-fraction", "1",
+               "--reward-loss", "regression", "--segment-length", "1", "--query-selection", "diverse")  # fmt: skip
+    logged = scalars(next((tmp_path / "runs").iterdir()))
+    assert logged["reward/labels"] == [12.0] * len(logged["reward/labels"])  # all asked before RL, none later
+    assert len(logged["reward/labels"]) == 6  # the last random-policy rollout and 5 RL rollouts
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--initial-label-fraction", "0"], "--initial-label-fraction"),
+        (["--reward-loss", "regression", "--teacher", "stoc"], "only the oracle"),
+        (["--query-selection", "diverse", "--diverse-multiplier", "20"], "--diverse-multiplier"),
+    ],
+)
+def test_impossible_ablation_flags_give_one_line_error(run_script, flags, message):
+    assert_one_line_error(run_script("prefppo_continuous.py", *flags, check=False, timeout=120), message)
