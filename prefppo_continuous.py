@@ -130,6 +130,14 @@ class Args:
     teacher_equal: float | None = None
     """equal: returns closer than this fraction of a typical segment return are labelled 0.5 (None: preset)"""
 
+    # Offline data: queries cut from recorded trajectories, some of known reward (format in the README)
+    offline_dataset: str | None = None
+    """npz file of trajectories: the initial labels are asked on its segments instead of on random-policy rollouts"""
+    anchor_fraction: float = 0.0
+    """with --offline-dataset: share of its episodes whose true rewards the reward model is told (anchor segments)"""
+    save_dataset: str | None = None
+    """write every step of this run (raw obs, executed actions, reward paid, episode ends) to this npz file"""
+
     # to be filled in runtime
     batch_size: int = 0
     """the batch size (computed in runtime)"""
@@ -139,6 +147,8 @@ class Args:
     """the number of iterations (computed in runtime)"""
     num_random_iterations: int = 0
     """rollouts of the initial policy before RL starts (computed in runtime)"""
+    pool_rollouts: int = 0
+    """latest rollouts kept to cut online queries from (computed in runtime)"""
 
 
 # Segment lengths (steps) of rl-teacher's 1.5 s clips, rl_teacher/envs.py.
@@ -172,7 +182,11 @@ def check_args(args: Args) -> None:
     if args.num_iterations < 1:
         fail(f"--total-timesteps {args.total_timesteps} is less than one rollout ({args.batch_size} steps)")
     if args.reward_source == "env":
+        if args.offline_dataset or args.anchor_fraction:
+            fail("--offline-dataset and --anchor-fraction need --reward-source pref")
         return
+    if not 0 <= args.anchor_fraction < 1 or (args.anchor_fraction and not args.offline_dataset):
+        fail(f"--anchor-fraction {args.anchor_fraction} needs --offline-dataset and must be in [0, 1)")
     if args.num_labels < 1:
         fail(f"--num-labels must be at least 1, got {args.num_labels}")
     if args.ensemble_size < 1:
@@ -208,7 +222,8 @@ def check_args(args: Args) -> None:
         )
     # Enough random-policy steps that the initial labels' segments need not overlap: two segments per label.
     initial_steps = 2 * args.segment_length * math.ceil(args.initial_label_fraction * args.num_labels)
-    args.num_random_iterations = max(1, math.ceil(initial_steps / args.batch_size))
+    args.pool_rollouts = max(1, math.ceil(initial_steps / args.batch_size))
+    args.num_random_iterations = 0 if args.offline_dataset else args.pool_rollouts  # a dataset replaces them
     if args.num_random_iterations >= args.num_iterations:
         fail(
             f"label budget too large for the run: {args.num_labels} labels need {args.num_random_iterations} "
@@ -385,13 +400,17 @@ class PreferenceDB:
         self.mu = torch.zeros(capacity)
         self.true_returns = torch.zeros(capacity, 2)
         self.counts = torch.zeros(capacity, ensemble_size)
+        # Known-reward anchors, apart from the labels: the true return a segment is known to have, NaN where unknown
+        self.anchor_returns = torch.full((capacity, 2), math.nan)
 
     def __len__(self):
         return self.size
 
-    def add(self, obs, actions, mu, true_returns):
+    def add(self, obs, actions, mu, true_returns, anchor_returns=None):
         new = slice(self.size, self.size + len(mu))
         self.obs[new], self.actions[new], self.mu[new], self.true_returns[new] = obs, actions, mu, true_returns
+        if anchor_returns is not None:
+            self.anchor_returns[new] = anchor_returns
         self.counts[new] = torch.poisson(torch.ones(len(mu), self.counts.shape[1]))
         self.size += len(mu)
         starved = self.counts[: self.size].sum(0) == 0  # every member needs at least one training pair
@@ -400,7 +419,8 @@ class PreferenceDB:
     def state_dict(self):
         n = self.size
         return {"obs": self.obs[:n], "actions": self.actions[:n], "mu": self.mu[:n],
-                "true_returns": self.true_returns[:n], "counts": self.counts[:n]}  # fmt: skip
+                "true_returns": self.true_returns[:n], "counts": self.counts[:n],
+                "anchor_returns": self.anchor_returns[:n]}  # fmt: skip
 
 
 def train_reward_ensemble(
@@ -408,7 +428,8 @@ def train_reward_ensemble(
 ):
     """Minibatches shared by all members in one pass. Each member weights a pair by its bootstrap count, so the
     pairs it holds out (count 0) give its validation loss and accuracy at no extra cost; then L2 adapts (App. A).
-    `regression` fits the segments' true returns by mean squared error instead (Sec. 3.3, "target").
+    `regression` fits the segments' true returns by mean squared error instead (Sec. 3.3, "target"). A segment of
+    known return (an anchor) enters the model with that return, which pins the scale and offset of the learned reward.
     Returns the new L2 coefficients and, per member, training loss, validation loss and validation accuracy."""
     reward_ensemble.train()
     sums = torch.zeros(6, len(l2_coef), device=device)  # over the round, per member: see `batch_sums`
@@ -416,6 +437,8 @@ def train_reward_ensemble(
         idx = torch.randint(len(db), (batch_size,))
         mu, counts = db.mu[idx].to(device), db.counts[idx].T.to(device)
         returns = reward_ensemble.segment_returns(db.obs[idx].to(device), db.actions[idx].to(device))  # (K, B, 2)
+        anchors = db.anchor_returns[idx].to(device)  # an anchor's known return stands in for its predicted sum
+        returns = torch.where(anchors.isnan(), returns, anchors)
         if regression:
             loss = (returns - db.true_returns[idx].to(device)).pow(2).mean(-1)  # (K, B)
         else:
@@ -464,17 +487,91 @@ class SegmentPool:
         thresholds (its mean episode return x L / episode length, the same in fixed-horizon episodes)."""
         return torch.cat([rewards.flatten() for _, _, rewards, _ in self.rollouts]).mean().item() * self.segment_length
 
-    def sample_pairs(self, num_pairs: int):
-        """Uniform over valid segments of the pool: obs (n, 2, L, D), actions (n, 2, L, A), true rewards (n, 2, L)."""
+    def num_segments(self) -> int:
+        return sum(len(starts) for *_, starts in self.rollouts)
+
+    def sample_segments(self, num: int):
+        """Uniform over valid segments of the pool: obs (n, L, D), actions (n, L, A), true rewards (n, L)."""
         obs, actions, rewards, starts = zip(*self.rollouts, strict=True)
         obs, actions, rewards = torch.stack(obs), torch.stack(actions), torch.stack(rewards)
         starts = torch.cat([torch.nn.functional.pad(s, (1, 0), value=i) for i, s in enumerate(starts)])
-        picked = starts[torch.randint(len(starts), (2 * num_pairs,))]
+        picked = starts[torch.randint(len(starts), (num,))]
         rollout, env = picked[:, :1], picked[:, 2:]
         steps = picked[:, 1:2] + torch.arange(self.segment_length)
-        pair = (num_pairs, 2, self.segment_length)
-        return (obs[rollout, steps, env].view(*pair, -1), actions[rollout, steps, env].view(*pair, -1),
-                rewards[rollout, steps, env].view(pair))  # fmt: skip
+        return obs[rollout, steps, env], actions[rollout, steps, env], rewards[rollout, steps, env]
+
+    def sample_pairs(self, num_pairs: int):
+        """Pairs of segments: obs (n, 2, L, D), actions (n, 2, L, A), true rewards (n, 2, L)."""
+        return tuple(x.view(num_pairs, 2, *x.shape[1:]) for x in self.sample_segments(2 * num_pairs))
+
+
+# The file format of --offline-dataset and --save-dataset: an .npz archive, one row per step, episodes one after
+# another (see the README).
+DATASET_FIELDS = {"observations": 2, "actions": 2, "rewards": 1, "episode_ends": 1}  # name: number of dimensions
+
+
+def save_dataset(path, raw_obs, actions, rewards, episode_ends):
+    """Writes a run's steps, (T, E, ...) as collected, env after env; the last step of each env ends an episode."""
+    episode_ends = episode_ends.bool().clone()
+    episode_ends[-1] = True  # the recording stops there
+    steps = [x.transpose(0, 1).flatten(0, 1).numpy() for x in (raw_obs, actions, rewards, episode_ends)]
+    np.savez_compressed(path, **dict(zip(DATASET_FIELDS, steps, strict=True)))
+
+
+def load_dataset(path: str, env_id: str) -> dict[str, torch.Tensor]:
+    """Reads an --offline-dataset file and checks it against the env: any defect is a one-line error."""
+    probe = gym.make(env_id)
+    dims = {"observations": probe.observation_space.shape[0], "actions": probe.action_space.shape[0]}
+    probe.close()
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            data = {key: archive[key] for key in archive.files}
+    except Exception as e:  # a missing file, not an archive, a corrupt member: numpy raises many kinds
+        fail(f"--offline-dataset {path}: cannot read it as an .npz archive ({type(e).__name__}: {e})")
+    missing = [name for name in DATASET_FIELDS if name not in data]
+    if missing:
+        fail(f"--offline-dataset {path}: no {', '.join(missing)} (it needs {', '.join(DATASET_FIELDS)})")
+    for name, ndim in DATASET_FIELDS.items():
+        field = data[name]
+        if field.ndim != ndim or len(field) != len(data["observations"]) or len(field) == 0:
+            fail(f"--offline-dataset {path}: {name} has shape {field.shape}; every field needs the same N > 0 rows")
+        if name in dims and field.shape[1] != dims[name]:
+            fail(f"--offline-dataset {path}: {name} have {field.shape[1]} dimensions, {env_id} has {dims[name]}")
+        if not (np.issubdtype(field.dtype, np.number) or field.dtype == bool):
+            fail(f"--offline-dataset {path}: {name} are {field.dtype}, not numbers")
+    if not (np.isfinite(data["observations"]).all() and np.isfinite(data["actions"]).all()):
+        fail(f"--offline-dataset {path}: observations and actions must be finite")
+    if np.isinf(data["rewards"]).any() or not np.isin(data["episode_ends"], [0, 1]).all():
+        fail(f"--offline-dataset {path}: rewards must be finite or NaN (unknown), episode_ends 0/1 or bool")
+    dataset = {name: torch.tensor(data[name], dtype=torch.float32) for name in DATASET_FIELDS}
+    dataset["episode_ends"][-1] = 1.0  # the file's last step ends an episode
+    return dataset
+
+
+def offline_pools(dataset, segment_length: int, anchor_fraction: float):
+    """The dataset's segments, as a pool of segments to learn about and one of anchors: a random anchor_fraction of
+    the episodes whose rewards are all known. Episodes with a NaN reward are left out: a synthetic teacher needs it."""
+    ends = dataset["episode_ends"]
+    episode = torch.cat([torch.zeros(1), ends.cumsum(0)[:-1]]).long()  # episode index of each step
+    known = torch.ones(int(episode[-1]) + 1, dtype=torch.bool)
+    known[episode[dataset["rewards"].isnan()]] = False
+    known_episodes = known.nonzero().flatten()
+    anchor = torch.zeros_like(known)
+    anchor[known_episodes[torch.randperm(len(known_episodes))[: round(anchor_fraction * len(known_episodes))]]] = True
+    if anchor_fraction > 0 and not 0 < anchor.sum() < len(known_episodes):
+        fail(
+            f"--anchor-fraction {anchor_fraction} of the dataset's {len(known_episodes)} episodes of known reward "
+            "leaves no anchor or nothing else to learn about"
+        )
+    pools = []
+    for chosen in (known & ~anchor, anchor):
+        steps, pool = chosen[episode], SegmentPool(1, segment_length)
+        if steps.sum() >= segment_length:
+            pool.add(*(dataset[name][steps].unsqueeze(1) for name in DATASET_FIELDS))
+        pools.append(pool if pool.rollouts and pool.num_segments() else None)
+    if pools[0] is None or (anchor_fraction > 0 and pools[1] is None):
+        fail(f"no episode of known reward in the dataset is {segment_length} steps long (--segment-length)")
+    return pools
 
 
 def pick_queries(
@@ -566,10 +663,16 @@ def bpref_label(seg_rewards, typical_return, beta, gamma, eps, skip, equal):
     return mu[answered], answered
 
 
-def ask_teacher(args, reward_ensemble, db, pool, num_queries, device):
+def ask_teacher(args, reward_ensemble, db, pool, num_queries, device, anchor_pool=None):
     """One round of queries: candidates cut from the pool, the picker's choice, the teacher's labels into D (skipped
-    queries are dropped, Sec. 2.2: "can't tell"). Returns the number asked, skipped ones too (B-Pref counts them)."""
-    cand_obs, cand_actions, cand_rewards = pool.sample_pairs(num_queries * args.candidate_multiplier)
+    queries are dropped, Sec. 2.2: "can't tell"). With an anchor pool, the second segment of every pair is an anchor,
+    whose known return goes into D. Returns the number asked, skipped ones too (B-Pref counts them)."""
+    num_candidates = num_queries * args.candidate_multiplier
+    if anchor_pool is None:
+        cand_obs, cand_actions, cand_rewards = pool.sample_pairs(num_candidates)
+    else:
+        pairs = zip(pool.sample_segments(num_candidates), anchor_pool.sample_segments(num_candidates), strict=True)
+        cand_obs, cand_actions, cand_rewards = (torch.stack(pair, 1) for pair in pairs)
     picked = pick_queries(
         reward_ensemble, cand_obs.to(device), cand_actions.to(device), num_queries, args.query_selection,
         args.diverse_multiplier, db.obs[: len(db)],
@@ -579,8 +682,12 @@ def ask_teacher(args, reward_ensemble, db, pool, num_queries, device):
         seg_rewards, pool.typical_return(), args.teacher_beta, args.teacher_gamma, args.teacher_eps, args.teacher_skip,
         args.teacher_equal,
     )  # fmt: skip
+    true_returns = seg_rewards.sum(-1)[answered]
+    anchor_returns = torch.full_like(true_returns, math.nan)
+    if anchor_pool is not None:
+        anchor_returns[:, 1] = true_returns[:, 1]
     if answered.any():
-        db.add(cand_obs[picked][answered], cand_actions[picked][answered], mu, seg_rewards.sum(-1)[answered])
+        db.add(cand_obs[picked][answered], cand_actions[picked][answered], mu, true_returns, anchor_returns)
     return len(picked)
 
 
@@ -644,6 +751,7 @@ if __name__ == "__main__":
     args = tyro.cli(Args)
     check_args(args)
     preferences = args.reward_source == "pref"
+    dataset = load_dataset(args.offline_dataset, args.env_id) if args.offline_dataset else None  # checked up front
     run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     if args.track:
         import wandb
@@ -685,7 +793,9 @@ if __name__ == "__main__":
         reward_optimizer = optim.Adam(reward_ensemble.parameters(), lr=args.reward_learning_rate)
         l2_coef = torch.full((args.ensemble_size,), args.reward_l2, device=device)
         db = PreferenceDB(args.num_labels, args.segment_length, obs_dim, act_dim, args.ensemble_size)
-        pool = SegmentPool(args.num_random_iterations, args.segment_length)
+        pool = SegmentPool(args.pool_rollouts, args.segment_length)
+        if dataset is not None:
+            offline_pool, anchor_pool = offline_pools(dataset, args.segment_length, args.anchor_fraction)
         num_asked = 0  # queries put to the teacher: the budget counts skipped ones too (B-Pref)
         train_loss = val_loss = val_accuracy = torch.full((args.ensemble_size,), math.nan)
 
@@ -709,6 +819,8 @@ if __name__ == "__main__":
     envs.action_space.seed(args.seed)
     next_done = torch.zeros(args.num_envs).to(device)
     rl_total_steps = (args.num_iterations - args.num_random_iterations) * args.batch_size
+    pretrain_iteration = max(args.num_random_iterations, 1)  # the last random-policy rollout, or the first rollout
+    recorded = []  # the rollouts, for --save-dataset
 
     for iteration in range(1, args.num_iterations + 1):
         rl_iteration = iteration - args.num_random_iterations  # <= 0 while the initial policy collects labels
@@ -742,11 +854,19 @@ if __name__ == "__main__":
                 writer.add_scalar("charts/episodic_length", final_info["standard_length"][i], global_step)
                 writer.add_scalar("charts/training_return", final_info["training_return"][i], global_step)
 
+        executed_actions = torch.max(torch.min(actions, action_high), action_low)
+        if args.save_dataset:
+            recorded.append([x.cpu().clone() for x in (raw_obs, executed_actions, true_rewards, episode_ends)])
+
         # PREFERENCES: ask the teacher for the labels the schedule wants now, refit the reward, relabel the rollout
         if preferences:
-            executed_actions = torch.max(torch.min(actions, action_high), action_low)
             pool.add(raw_obs, executed_actions, true_rewards, episode_ends)
             if rl_iteration >= 0:
+                if dataset is not None and iteration == pretrain_iteration:  # the initial labels, from the dataset
+                    initial = labels_wanted(
+                        0, rl_total_steps, args.num_labels, args.initial_label_fraction, args.label_schedule_horizon
+                    )
+                    num_asked += ask_teacher(args, reward_ensemble, db, offline_pool, initial, device, anchor_pool)
                 wanted = labels_wanted(
                     rl_iteration * args.batch_size, rl_total_steps, args.num_labels, args.initial_label_fraction,
                     args.label_schedule_horizon,
@@ -755,7 +875,7 @@ if __name__ == "__main__":
                     num_asked += ask_teacher(args, reward_ensemble, db, pool, wanted - num_asked, device)
                 # pre-training before RL: epochs over the initial labels; later a few updates per rollout
                 rounds = [math.ceil(len(db) / args.reward_batch_size)] * args.pretrain_epochs
-                rounds = rounds if rl_iteration == 0 else [args.reward_updates]
+                rounds = rounds if iteration == pretrain_iteration else [args.reward_updates]
                 for num_updates in rounds if len(db) else []:  # a skipping teacher may have left D empty
                     l2_coef, train_loss, val_loss, val_accuracy = train_reward_ensemble(
                         reward_ensemble, reward_optimizer, db, l2_coef, num_updates, args.reward_batch_size,
@@ -893,6 +1013,10 @@ if __name__ == "__main__":
             writer.add_scalar("eval/episodic_return", episode_return, episode)
         print(f"eval: true return over {args.eval_episodes} episodes of the standard env, "
               f"mean={np.mean(eval_returns):.1f} std={np.std(eval_returns):.1f}")  # fmt: skip
+
+    if args.save_dataset:
+        save_dataset(args.save_dataset, *(torch.cat(rollouts) for rollouts in zip(*recorded, strict=True)))
+        print(f"dataset of {len(recorded) * args.batch_size} steps saved to {args.save_dataset}")
 
     if args.save_model:
         model_path = f"runs/{run_name}/{args.exp_name}.cleanrl_model"

@@ -3,6 +3,7 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
 from conftest import assert_one_line_error, scalars
@@ -235,4 +236,77 @@ def test_sec_3_3_ablations_run(run_script, tmp_path):
     ],
 )
 def test_impossible_ablation_flags_give_one_line_error(run_script, flags, message):
+    assert_one_line_error(run_script("prefppo_continuous.py", *flags, check=False, timeout=120), message)
+
+
+def make_dataset(run_script, tmp_path, name="data.npz"):
+    """A dataset written by one run (plain PPO on HalfCheetah, 2,048 steps), as a user would make one."""
+    run_script("prefppo_continuous.py", *TINY[:2], "--total-timesteps", "2048", *TINY[4:], "--reward-source", "env",
+               "--save-dataset", name)  # fmt: skip
+    return tmp_path / name
+
+
+def test_saved_dataset_has_the_documented_format(run_script, tmp_path):
+    data = np.load(make_dataset(run_script, tmp_path))
+    assert {k: (data[k].shape, data[k].dtype.name) for k in data.files} == {
+        "observations": ((2048, 17), "float32"),
+        "actions": ((2048, 6), "float32"),
+        "rewards": ((2048,), "float32"),
+        "episode_ends": ((2048,), "bool"),
+    }
+    assert np.flatnonzero(data["episode_ends"]).tolist() == [999, 1999, 2047]  # 1000-step episodes, then the end
+    assert np.isfinite(data["rewards"]).all() and data["rewards"].std() > 0
+
+
+def test_offline_labels_pretrain_the_reward_before_the_first_rollout(run_script, tmp_path):
+    path = make_dataset(run_script, tmp_path)
+    run_script("prefppo_continuous.py", *TINY, "--num-labels", "12", "--initial-label-fraction", "0.5",
+               "--offline-dataset", path.name, "--save-model", "--exp-name", "offline")  # fmt: skip
+    run_dir = next((tmp_path / "runs").glob("*offline*"))
+    logged = scalars(run_dir)
+    assert len(logged["reward/labels"]) == 6  # every rollout is an RL rollout: no random-policy phase
+    assert logged["reward/labels"][0] >= 6 and logged["reward/labels"][-1] == 12
+    preferences = torch.load(next(run_dir.glob("*.cleanrl_model")), weights_only=False)["preferences"]
+    dataset_obs = torch.tensor(np.load(path)["observations"])
+    in_dataset = [(dataset_obs == seg[0]).all(1).any().item() for seg in preferences["obs"].flatten(0, 1)]
+    assert all(in_dataset[:12]) and not any(in_dataset[12:])  # the first 6 pairs were cut from the dataset, no more
+    assert preferences["anchor_returns"].isnan().all()  # no anchors unless asked for
+
+
+@pytest.mark.parametrize(
+    "content, flags, message",
+    [
+        (None, [], "cannot read it"),
+        (b"not an archive", [], "cannot read it"),
+        ({"actions": None, "rewards": None, "episode_ends": None}, [], "no actions, rewards, episode_ends"),
+        ({"observations": np.zeros((100, 17))}, [], "observations have 17 dimensions, Hopper-v5 has 11"),
+        ({"observations": np.zeros((100, 11)), "actions": np.zeros((99, 3))}, [], "same N > 0 rows"),
+        ({"observations": np.full((100, 11), np.nan)}, [], "must be finite"),
+        ({"episode_ends": np.full(100, 2)}, [], "episode_ends 0/1"),
+        ({"rewards": np.full(100, np.nan)}, [], "no episode of known reward"),
+        ({}, ["--segment-length", "200"], "no episode of known reward in the dataset is 200 steps long"),
+        ({}, ["--anchor-fraction", "0.5"], "leaves no anchor or nothing else"),
+    ],
+)
+def test_bad_dataset_gives_one_line_error(run_script, tmp_path, content, flags, message):
+    path = tmp_path / "bad.npz"
+    if isinstance(content, bytes):
+        path.write_bytes(content)
+    elif content is not None:
+        fields = {"observations": np.zeros((100, 11)), "actions": np.zeros((100, 3)), "rewards": np.zeros(100),
+                  "episode_ends": np.zeros(100, dtype=bool), **content}  # fmt: skip
+        np.savez(path, **{name: value for name, value in fields.items() if value is not None})  # None: left out
+    proc = run_script("prefppo_continuous.py", "--total-timesteps", "4096", "--num-labels", "10",
+                      "--offline-dataset", path.name, *flags, check=False, timeout=120)  # fmt: skip
+    assert_one_line_error(proc, message)
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--anchor-fraction", "0.5"], "needs --offline-dataset"),
+        (["--reward-source", "env", "--offline-dataset", "x.npz"], "need --reward-source pref"),
+    ],
+)
+def test_dataset_flags_without_a_dataset_give_one_line_error(run_script, flags, message):
     assert_one_line_error(run_script("prefppo_continuous.py", *flags, check=False, timeout=120), message)
