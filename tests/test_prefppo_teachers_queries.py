@@ -191,31 +191,39 @@ def constructed_segments(num_pairs, length=10):
     return obs, torch.zeros(num_pairs, 2, length, 1), (2 * obs[..., 0] + 1).sum(-1)
 
 
-def fit_constructed(regression):
-    """An ensemble fitted to 400 oracle-labelled pairs; its mean predicted returns on 500 fresh pairs, and theirs."""
+def fit_constructed(loss):
+    """An ensemble fitted to 400 oracle-labelled pairs by `loss`: comparisons, comparisons where the second segment
+    of every pair is an anchor of known return, or regression on the true returns. Returns its mean predicted
+    returns on 500 fresh pairs (held out, of known return) and their true returns."""
     torch.manual_seed(0)
     obs, actions, returns = constructed_segments(400)
+    anchor_returns = torch.full_like(returns, math.nan)
+    if loss == "anchors":
+        anchor_returns[:, 1] = returns[:, 1]
     db = PreferenceDB(400, 10, 2, 1, 3)
-    db.add(obs, actions, oracle_label(returns), returns)
+    db.add(obs, actions, oracle_label(returns), returns, anchor_returns)
     ensemble = RewardEnsemble(obs_dim=2, act_dim=1, ensemble_size=3, dropout=0.0)
     optimizer, l2_coef = torch.optim.Adam(ensemble.parameters(), lr=3e-3), torch.full((3,), 1e-3)
     for _ in range(100):
-        l2_coef, *_ = train_reward_ensemble(ensemble, optimizer, db, l2_coef, 7, 64, 0.1, "cpu", regression)
+        l2_coef, *_ = train_reward_ensemble(ensemble, optimizer, db, l2_coef, 7, 64, 0.1, "cpu", loss == "regression")
     obs, actions, returns = constructed_segments(500)
     with torch.no_grad():
         return ensemble.segment_returns(obs, actions).mean(0), returns
 
 
-def test_regression_on_true_returns_fits_them_where_comparisons_fit_only_their_order():
-    for regression in [True, False]:
-        predicted, returns = fit_constructed(regression)
-        rmse = (predicted - returns).pow(2).mean().sqrt().item()
-        order = ((predicted[:, 0] > predicted[:, 1]) == (returns[:, 0] > returns[:, 1])).float().mean().item()
-        assert order > 0.97, (regression, order)  # both rank fresh pairs right: measured 0.998 and 0.99
-        if regression:  # the "target" ablation recovers the returns themselves: RMSE 0.02 for a std of 3.7
-            assert rmse < 0.2, rmse
-        else:  # Bradley-Terry fixes neither offset nor scale: RMSE 18.8
-            assert rmse > 5, rmse
+@pytest.mark.parametrize("loss", ["comparisons", "anchors", "regression"])
+def test_anchors_and_regression_pin_the_returns_where_comparisons_fit_only_their_order(loss):
+    predicted, returns = fit_constructed(loss)  # true returns: mean 10, std 3.7
+    error = predicted - returns
+    rmse, bias = error.pow(2).mean().sqrt().item(), error.mean().item()
+    order = ((predicted[:, 0] > predicted[:, 1]) == (returns[:, 0] > returns[:, 1])).float().mean().item()
+    assert order > 0.95, order  # all three rank fresh pairs right: measured 0.99, 0.97, 0.998
+    if loss == "comparisons":  # Bradley-Terry alone fixes neither offset nor scale: measured RMSE 14.4
+        assert rmse > 5, rmse
+    elif loss == "anchors":  # known returns in the model pin both: measured RMSE 1.0, mean error 0.09
+        assert rmse < 1.5 and abs(bias) < 0.5, (rmse, bias)
+    else:  # the "target" ablation recovers the returns themselves: measured RMSE 0.02
+        assert rmse < 0.2, rmse
 
 
 def test_sec_3_3_ablations_run(run_script, tmp_path):
@@ -310,3 +318,15 @@ def test_bad_dataset_gives_one_line_error(run_script, tmp_path, content, flags, 
 )
 def test_dataset_flags_without_a_dataset_give_one_line_error(run_script, flags, message):
     assert_one_line_error(run_script("prefppo_continuous.py", *flags, check=False, timeout=120), message)
+
+
+def test_offline_pairs_with_anchors_carry_the_anchors_known_returns(run_script, tmp_path):
+    path = make_dataset(run_script, tmp_path)  # 3 episodes: 1000, 1000 and 48 steps
+    run_script("prefppo_continuous.py", *TINY, "--num-labels", "12", "--initial-label-fraction", "0.5",
+               "--offline-dataset", path.name, "--anchor-fraction", "0.5", "--save-model")  # fmt: skip
+    preferences = torch.load(next((tmp_path / "runs").glob("*/*.cleanrl_model")), weights_only=False)["preferences"]
+    anchors, true_returns = preferences["anchor_returns"], preferences["true_returns"]
+    offline = len(anchors) - 6  # the 6 online labels come last
+    assert offline == 6
+    assert torch.equal(anchors[:offline, 1], true_returns[:offline, 1])  # the second segment: an anchor
+    assert anchors[:offline, 0].isnan().all() and anchors[offline:].isnan().all()  # the others: unknown
