@@ -89,10 +89,13 @@ class Args:
     """initial L2 coefficient, then adapted to keep validation loss in [1.1, 1.5] x training loss (0 turns L2 off)"""
     label_noise: float = 0.1
     """assumed chance that the teacher answers uniformly at random: P' = (1 - noise) P + noise / 2 (0 turns it off)"""
-    query_selection: Literal["disagreement", "random"] = "disagreement"
-    """`disagreement`: ask the pairs whose predicted preference varies most across the ensemble; `random`: any"""
+    query_selection: Literal["disagreement", "random", "diverse"] = "disagreement"
+    """`disagreement`: ask the pairs whose predicted preference varies most across the ensemble; `random`: any;
+    `diverse`: of the most disputed pairs, a batch spread over state space (k-center, as B-Pref's kcenter_disagree)"""
     candidate_multiplier: int = 10
-    """candidate pairs sampled per query asked, for the disagreement picker"""
+    """candidate pairs sampled per query asked, for the disagreement and diverse pickers"""
+    diverse_multiplier: int = 5
+    """with `diverse`: the top-variance pairs kept per query asked, from which k-center picks (B-Pref: half of them)"""
     initial_labels: int = 500
     """labels asked on rollouts of the randomly initialised policy, before RL starts (App. A.2: 500)"""
     label_schedule_horizon: float = 5e6
@@ -107,6 +110,8 @@ class Args:
     """labelled pairs per reward-model minibatch"""
     reward_learning_rate: float = 3e-4
     """Adam learning rate of the reward ensemble"""
+    reward_loss: Literal["comparison", "regression"] = "comparison"
+    """`comparison`: Bradley-Terry on the labels; `regression`: MSE to the segments' true returns (Sec. 3.3 "target")"""
     reward_std: float = 0.05
     """std of the learned reward given to A2C (App. A.2: 0.05, so that A2C's usual settings fit)"""
     reward_norm_segments: int = 64
@@ -115,6 +120,20 @@ class Args:
     """steps kept to cut queries from, as a uint8 84x84 frame + 6 bytes: pool-size x 7,062 bytes, 168 MiB for 25,000"""
     episode_end_penalty: float = 10000.0
     """points the oracle takes off a clip in which the game ends, in all games but Pong (App. A); > any clip's score"""
+
+    # Simulated teachers of B-Pref (Lee et al. 2021): a preset, and overrides of its parameters
+    teacher: Literal["oracle", "stoc", "mistake", "skip", "equal", "myopic"] = "oracle"
+    """who answers the queries: the paper's oracle (the higher true return wins) or a B-Pref preset, see TEACHERS"""
+    teacher_beta: float | None = None
+    """rationality: labels drawn with P[first] = sigmoid(beta (R1 - R2)); inf always picks the better (None: preset)"""
+    teacher_gamma: float | None = None
+    """myopia: step t of an L-step segment weighs gamma^(L-1-t) in the teacher's return (None: preset)"""
+    teacher_eps: float | None = None
+    """mistake: chance that the teacher's label is flipped (None: preset)"""
+    teacher_skip: float | None = None
+    """skip: queries with both returns below this fraction of a typical segment return are dropped (None: preset)"""
+    teacher_equal: float | None = None
+    """equal: returns closer than this fraction of a typical segment return are labelled 0.5 (None: preset)"""
 
     # to be filled in runtime
     batch_size: int = 0
@@ -178,6 +197,23 @@ def check_args(args: Args) -> None:
         fail(f"--label-noise must be in [0, 1), got {args.label_noise}")
     if min(args.initial_labels, args.label_buffer_size, args.reward_batch_size) < 1:
         fail("--initial-labels, --label-buffer-size and --reward-batch-size must be at least 1")
+    for name, value in TEACHERS.get(args.teacher, ORACLE).items():  # the preset fills the parameters not given
+        if getattr(args, f"teacher_{name}") is None:
+            setattr(args, f"teacher_{name}", value)
+    if not (args.teacher_beta > 0 and 0 < args.teacher_gamma <= 1 and 0 <= args.teacher_eps <= 1):
+        fail(
+            f"teacher parameters out of range: --teacher-beta {args.teacher_beta} must be > 0, --teacher-gamma "
+            f"{args.teacher_gamma} in (0, 1], --teacher-eps {args.teacher_eps} in [0, 1]"
+        )
+    if min(args.teacher_skip, args.teacher_equal) < 0:
+        fail(f"--teacher-skip {args.teacher_skip} and --teacher-equal {args.teacher_equal} must be >= 0")
+    if args.reward_loss == "regression" and any(getattr(args, f"teacher_{k}") != v for k, v in ORACLE.items()):
+        fail("--reward-loss regression fits the true segment returns, which only the oracle teacher gives")
+    if args.query_selection == "diverse" and not 1 <= args.diverse_multiplier <= args.candidate_multiplier:
+        fail(
+            f"--diverse-multiplier {args.diverse_multiplier} must be between 1 and --candidate-multiplier "
+            f"{args.candidate_multiplier}: the pairs it keeps are taken from the candidates"
+        )
     pool_steps = args.pool_size // args.num_envs - (FRAME_STACK - 1)  # a segment's first stack reaches 3 steps back
     if not 1 <= args.segment_length <= pool_steps:
         fail(
@@ -355,9 +391,12 @@ class PreferenceDB:
                 "counts": self.counts[order], "num_added": self.num_added}  # fmt: skip
 
 
-def train_reward_ensemble(reward_ensemble, optimizer, db, l2_coef, num_updates, batch_size, label_noise, device):
+def train_reward_ensemble(
+    reward_ensemble, optimizer, db, l2_coef, num_updates, batch_size, label_noise, device, regression=False
+):
     """Minibatches shared by all members in one pass. Each member weights a pair by its bootstrap count, so the
     pairs it holds out (count 0) give its validation loss and accuracy at no extra cost; then L2 adapts (App. A).
+    `regression` fits the segments' true returns by mean squared error instead (Sec. 3.3, "target").
     Returns the new L2 coefficients and, per member, training loss, validation loss and validation accuracy."""
     reward_ensemble.train()
     sums = torch.zeros(6, len(l2_coef), device=device)  # over the round, per member: see `batch_sums`
@@ -365,7 +404,10 @@ def train_reward_ensemble(reward_ensemble, optimizer, db, l2_coef, num_updates, 
         idx = torch.randint(len(db), (batch_size,))
         mu, counts = db.mu[idx].to(device), db.counts[idx].T.to(device)
         returns = reward_ensemble.segment_returns(db.frames[idx].to(device))  # (K, B, 2)
-        loss = preference_loss(returns, mu, label_noise)  # (K, B)
+        if regression:
+            loss = (returns - db.true_returns[idx].to(device)).pow(2).mean(-1)  # (K, B)
+        else:
+            loss = preference_loss(returns, mu, label_noise)  # (K, B)
         train_loss = (loss * counts).sum(1) / counts.sum(1).clamp_min(1)
         optimizer.zero_grad()
         (train_loss + l2_coef * reward_ensemble.l2_penalty()).sum().backward()
@@ -419,6 +461,13 @@ class SegmentPool:
             self.next_depth = torch.where(self.episode_ends[pos], 0, (self.next_depth + 1).clamp_max(FRAME_STACK - 1))
             self.steps += 1
 
+    def typical_return(self, end_penalty: float) -> float:
+        """The oracle's return of a segment at the pool's mean oracle reward per step: B-Pref's scale for the skip
+        and equal thresholds (its mean episode return x L / episode length)."""
+        kept = min(self.steps, self.capacity)
+        rewards = oracle_rewards(self.true_rewards[:kept], self.episode_ends[:kept], end_penalty)
+        return rewards.mean().item() * self.segment_length
+
     def sample_pairs(self, num_pairs: int):
         """Uniform over valid segment starts: (num_pairs, 2, 2) of (step, env), step counted since the first add."""
         oldest, L = max(0, self.steps - self.capacity), self.segment_length
@@ -444,10 +493,14 @@ class SegmentPool:
                 self.episode_ends[steps, env])  # fmt: skip
 
 
-def pick_queries(reward_ensemble, pool, candidates, num_queries, query_selection, batch_size, device):
+def pick_queries(
+    reward_ensemble, pool, candidates, num_queries, query_selection, batch_size, device, diverse_multiplier=1
+):
     """Indices of the candidate pairs to ask: those whose predicted P[first preferred] varies most across the
-    ensemble (Sec. 2.2.4), or the first ones, since candidates are already drawn at random. Candidates are
-    (step, env) starts in the pool, cut into segments a batch at a time to bound the memory."""
+    ensemble (Sec. 2.2.4), or the first ones, since candidates are already drawn at random. `diverse` keeps the
+    diverse_multiplier x num_queries most disputed pairs, then picks the batch from them by k-center on
+    `pair_features`, so that it covers more of state space. Candidates are (step, env) starts in the pool, cut into
+    segments a batch at a time to bound the memory."""
     if query_selection == "random":
         return torch.arange(num_queries)
     reward_ensemble.eval()
@@ -457,7 +510,32 @@ def pick_queries(reward_ensemble, pool, candidates, num_queries, query_selection
             returns = reward_ensemble.segment_returns(pool.segments(batch)[0].to(device))
             p_first = torch.sigmoid(returns[..., 0] - returns[..., 1])  # (K, n)
             variances.append(p_first.var(0, unbiased=False))
-    return torch.cat(variances).topk(num_queries).indices.cpu()
+    variance = torch.cat(variances).cpu()
+    if query_selection == "disagreement":
+        return variance.topk(num_queries).indices
+    disputed = variance.topk(min(len(variance), diverse_multiplier * num_queries)).indices  # most disputed first
+    features = torch.cat([pair_features(pool.segments(batch)[0]) for batch in candidates[disputed].split(batch_size)])
+    return disputed[k_center_greedy(features, num_queries, features[:0])]
+
+
+def pair_features(seg_frames):
+    """A pair's place in state space, for k-center: each segment's mean frame, average-pooled to 21x21 and scaled to
+    [0, 1]; uint8 (n, 2, L + 3, 84, 84) -> (n, 2 x 441). Whole segments would be 2 x 28 x 84 x 84 numbers a pair."""
+    mean_frames = seg_frames.float().mean(2) / 255.0
+    return nn.functional.avg_pool2d(mean_frames, 4).flatten(1)
+
+
+def k_center_greedy(features, num_picks, centers):
+    """Greedy farthest-point selection (k-center, Sener and Savarese 2018, as in B-Pref): each pick is the point
+    farthest, in Euclidean distance, from the centers and the earlier picks; with no centers the first is point 0."""
+    nearest = (
+        torch.cdist(features, centers).min(1).values if len(centers) else features.new_full((len(features),), math.inf)
+    )
+    picks = []
+    for _ in range(min(num_picks, len(features))):
+        picks.append(int(nearest.argmax()))
+        nearest = torch.minimum(nearest, (features - features[picks[-1]]).norm(dim=1))
+    return torch.tensor(picks, dtype=torch.long)
 
 
 def labels_wanted(rl_step: int, rl_total_steps: int, num_labels: int, initial_labels: int, horizon: float) -> int:
@@ -476,16 +554,56 @@ def oracle_end_penalty(env_id: str, penalty: float) -> float:
     return 0.0 if gym.spec(env_id).kwargs["game"] == "pong" else penalty
 
 
+def oracle_rewards(true_rewards, episode_ends, end_penalty):
+    """What the oracle judges a step by: its game score, less `end_penalty` where the game ends."""
+    return true_rewards - end_penalty * episode_ends.float()
+
+
 def oracle_returns(true_rewards, episode_ends, end_penalty):
     """What the oracle ranks segments by: their game score, less `end_penalty` per episode end in them.
     true_rewards, episode_ends: (..., L); returns (...)."""
-    return true_rewards.sum(-1) - end_penalty * episode_ends.float().sum(-1)
+    return oracle_rewards(true_rewards, episode_ends, end_penalty).sum(-1)
 
 
 def oracle_label(true_returns):
     """The paper's synthetic teacher: prefers the segment with the higher true return; equal returns give 0.5.
     true_returns: (n, 2); returns mu = P(first preferred), (n,)."""
     return (torch.sign(true_returns[:, 0] - true_returns[:, 1]) + 1) / 2
+
+
+# B-Pref's simulated teachers (Lee et al. 2021, Sec. 3.2), as the parameters of `bpref_label`: rationality beta (inf:
+# deterministic), myopia gamma, mistake eps, and the skip and equal thresholds as fractions of a typical segment return.
+ORACLE = {"beta": math.inf, "gamma": 1.0, "eps": 0.0, "skip": 0.0, "equal": 0.0}
+TEACHERS = {
+    "oracle": ORACLE,
+    "stoc": {**ORACLE, "beta": 1.0},
+    "mistake": {**ORACLE, "eps": 0.1},
+    "skip": {**ORACLE, "skip": 0.1},
+    "equal": {**ORACLE, "equal": 0.1},
+    "myopic": {**ORACLE, "gamma": 0.9},
+}
+
+
+def bpref_label(seg_rewards, typical_return, beta, gamma, eps, skip, equal):
+    """B-Pref's simulated teacher (Lee et al. 2021) on the oracle's per-step rewards of the pairs, (n, 2, L), in its
+    order: skip, equal, myopia, rationality, mistake. With the oracle's parameters it is `oracle_label` and draws no
+    random numbers. Returns mu = P(first preferred) of the answered queries, and which of the n were answered."""
+    returns = seg_rewards.sum(-1)
+    # B-Pref's thresholds: the fraction times a typical segment's return; a threshold <= 0 skips nothing
+    skip_threshold, equal_threshold = skip * typical_return, equal * typical_return
+    answered = returns.max(1).values > skip_threshold if skip_threshold > 0 else torch.ones(len(returns), dtype=bool)
+    equally_good = (returns[:, 0] - returns[:, 1]).abs() < equal_threshold  # on the undiscounted returns, as B-Pref
+    if gamma < 1:  # the myopic teacher weighs recent steps more: the last step 1, the first gamma^(L-1)
+        steps = seg_rewards.shape[-1]
+        returns = (seg_rewards * gamma ** torch.arange(steps - 1, -1, -1, dtype=seg_rewards.dtype)).sum(-1)
+    if math.isinf(beta):
+        mu = oracle_label(returns)
+    else:  # a Bradley-Terry rater: the better segment wins more often the larger the gap
+        mu = torch.bernoulli(torch.sigmoid(beta * (returns[:, 0] - returns[:, 1])))
+    if eps > 0:
+        mu = torch.where(torch.rand(len(mu)) < eps, 1 - mu, mu)
+    mu = torch.where(equally_good, 0.5, mu)
+    return mu[answered], answered
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -565,6 +683,7 @@ if __name__ == "__main__":
         pool = SegmentPool(args.pool_size, args.num_envs, args.segment_length)
         end_penalty = oracle_end_penalty(args.env_id, args.episode_end_penalty)
         reward_credit = 0.0  # labelled pairs the reward model may train on, accrued at reward_pairs_per_step
+        num_asked = 0  # queries put to the teacher: the budget counts skipped ones too (B-Pref)
         logged_rewards, logged_true_rewards = [], []  # since the last correlation logged
 
     # ALGO Logic: Storage setup
@@ -624,21 +743,29 @@ if __name__ == "__main__":
                     rl_iteration * args.batch_size, rl_total_steps, args.num_labels, args.initial_labels,
                     args.label_schedule_horizon,
                 )  # fmt: skip
-                num_new = wanted - db.num_added
+                num_new = wanted - num_asked
                 if num_new > 0:
                     candidates = pool.sample_pairs(num_new * args.candidate_multiplier)
                     picked = pick_queries(
                         reward_ensemble, pool, candidates, num_new, args.query_selection, args.reward_batch_size,
-                        device,
+                        device, args.diverse_multiplier,
                     )  # fmt: skip
                     seg_frames, seg_rewards, seg_ends = pool.segments(candidates[picked])
-                    true_segment_returns = oracle_returns(seg_rewards, seg_ends, end_penalty)
-                    labels = oracle_label(true_segment_returns)
-                    db.add(seg_frames, labels, true_segment_returns)
+                    seg_oracle_rewards = oracle_rewards(seg_rewards, seg_ends, end_penalty)
+                    labels, answered = bpref_label(
+                        seg_oracle_rewards, pool.typical_return(end_penalty), args.teacher_beta, args.teacher_gamma,
+                        args.teacher_eps, args.teacher_skip, args.teacher_equal,
+                    )  # fmt: skip
+                    num_asked += num_new
+                    if answered.any():  # skipped queries are dropped (Sec. 2.2: "can't tell")
+                        db.add(seg_frames[answered], labels, seg_oracle_rewards.sum(-1)[answered])
                     writer.add_scalar("reward/labels", db.num_added, global_step)
+                    writer.add_scalar("reward/queries", num_asked, global_step)
                 # pre-training before RL: epochs over the initial labels; later one epoch whenever enough accrued
                 num_updates = math.ceil(len(db) / args.reward_batch_size)
-                if rl_iteration == 0:
+                if num_updates == 0:  # a skipping teacher may have left D empty
+                    rounds = 0
+                elif rl_iteration == 0:
                     rounds = args.pretrain_epochs
                 else:
                     reward_credit += args.batch_size * args.reward_pairs_per_step
@@ -647,7 +774,7 @@ if __name__ == "__main__":
                 for epoch in range(1, rounds + 1):
                     l2_coef, train_loss, val_loss, val_accuracy = train_reward_ensemble(
                         reward_ensemble, reward_optimizer, db, l2_coef, num_updates, args.reward_batch_size,
-                        args.label_noise, device,
+                        args.label_noise, device, args.reward_loss == "regression",
                     )  # fmt: skip
                     if rl_iteration == 0 and (epoch % 10 == 0 or epoch == rounds):
                         print(f"reward pre-training: epoch {epoch}/{rounds}, val_accuracy={val_accuracy.mean():.3f}")
