@@ -32,6 +32,23 @@ CONFIGS = {
     "pref350": ["--num-labels", "350"],
     # diagnostic: the standard env's termination reaches the learner (leaks reward, see pitfalls; not the default)
     "pref1400-term": ["--num-labels", "1400", "--fixed-horizon", "False"],
+    # issue 6: query pickers at a small budget, where the choice of queries matters most
+    "pref350-random": ["--num-labels", "350", "--query-selection", "random"],
+    "pref350-disagreement": ["--num-labels", "350", "--query-selection", "disagreement"],
+    "pref350-diverse": ["--num-labels", "350", "--query-selection", "diverse"],
+    # issue 6: B-Pref's teachers
+    "pref1400-stoc": ["--num-labels", "1400", "--teacher", "stoc"],
+    "pref1400-mistake": ["--num-labels", "1400", "--teacher", "mistake"],
+    "pref1400-skip": ["--num-labels", "1400", "--teacher", "skip"],
+    "pref1400-equal": ["--num-labels", "1400", "--teacher", "equal"],
+    "pref1400-myopic": ["--num-labels", "1400", "--teacher", "myopic"],
+    # the ablations of Sec. 3.3, at 1400 labels
+    "pref1400-random-queries": ["--num-labels", "1400", "--query-selection", "random"],
+    "pref1400-no-ensemble": ["--num-labels", "1400", "--ensemble-size", "1", "--query-selection", "random"],
+    "pref1400-no-online-queries": ["--num-labels", "1400", "--initial-label-fraction", "1"],
+    "pref1400-no-regularization": ["--num-labels", "1400", "--reward-l2", "0"],
+    "pref1400-no-segments": ["--num-labels", "1400", "--segment-length", "1"],
+    "pref1400-target": ["--num-labels", "1400", "--reward-loss", "regression"],
 }
 FIELDS = ["env_id", "config", "seed", "total_timesteps", "final_return_last10", "eval_return_mean", "eval_return_std",
           "training_return_last10", "sps", "wall_time_s", "labels_used", "reward_val_accuracy",
