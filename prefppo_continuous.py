@@ -1,8 +1,10 @@
 # PPO on MuJoCo with a reward learned from preferences: Christiano et al., "Deep reinforcement learning from human
 # preferences", NeurIPS 2017 (arXiv:1706.03741). The PPO part follows CleanRL's ppo_continuous_action.py.
+import contextlib
 import math
 import os
 import random
+import sqlite3
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -38,6 +40,8 @@ class Args:
     """whether to capture videos of the agent's performance (check out `videos` folder)"""
     save_model: bool = False
     """whether to save the policy, the reward ensemble and the preference database into `runs/{run_name}`"""
+    resume: str | None = None
+    """continue a stopped or killed run from its folder `runs/<run_name>`, with that run's arguments"""
 
     # Algorithm specific arguments
     env_id: str = "Hopper-v5"
@@ -110,6 +114,14 @@ class Args:
     """labelled pairs per reward-model minibatch"""
     reward_learning_rate: float = 3e-4
     """Adam learning rate of the reward ensemble"""
+    teacher: Literal["oracle", "human"] = "oracle"
+    """`oracle`: the synthetic teacher prefers the higher true return; `human`: you, on a web page (see README)"""
+    label_host: str = "127.0.0.1"
+    """`--teacher human`: the address the labeling page listens on (the default is reachable from this machine only)"""
+    label_port: int = 8765
+    """`--teacher human`: the labeling page's port (0 picks a free one)"""
+    preferences: str | None = None
+    """start with the labels of an earlier run's preference database, `runs/<run_name>/preferences.sqlite`"""
 
     # to be filled in runtime
     batch_size: int = 0
@@ -153,6 +165,8 @@ def check_args(args: Args) -> None:
     if args.num_iterations < 1:
         fail(f"--total-timesteps {args.total_timesteps} is less than one rollout ({args.batch_size} steps)")
     if args.reward_source == "env":
+        if args.teacher == "human" or args.preferences:
+            fail("--teacher human and --preferences need --reward-source pref")
         return
     if args.num_labels < 1:
         fail(f"--num-labels must be at least 1, got {args.num_labels}")
@@ -247,6 +261,27 @@ def make_env(env_id, idx, capture_video, run_name, fixed_horizon):
     return thunk
 
 
+class SegmentRenderer:
+    """For the human teacher, in its render thread: draws a segment from its stored simulator states (qpos, qvel),
+    so the learner never renders; every k-th step, for a clip that plays at real speed."""
+
+    def __init__(self, env_id: str, size: int = 256, max_fps: float = 30.0):
+        self.env = gym.make(env_id, render_mode="rgb_array", width=size, height=size)
+        self.env.reset(seed=0)
+        self.sim = self.env.unwrapped
+        self.stride = max(1, round(1 / (self.sim.dt * max_fps)))
+
+    def __call__(self, states):
+        frames = []
+        for state in states[:: self.stride]:
+            self.sim.set_state(state[: self.sim.model.nq], state[self.sim.model.nq :])
+            frames.append(self.env.render())
+        return np.stack(frames), 1 / (self.sim.dt * self.stride)
+
+    def close(self):
+        self.env.close()
+
+
 def normalize_obs(raw_obs: np.ndarray, obs_rms: RunningMeanStd) -> np.ndarray:
     """What the policy sees: CleanRL's NormalizeObservation and clip, kept outside the env so that the reward model
     gets the raw observations (pitfalls.md: drifting normalisation would move its inputs under it)."""
@@ -335,34 +370,93 @@ def adapt_l2(l2_coef, train_loss, val_loss, factor=1.1):
     return torch.where(ratio > 1.5, l2_coef * factor, torch.where(ratio < 1.1, l2_coef / factor, l2_coef))
 
 
+LABEL_COLUMNS = "time, teacher, mu, true_returns, obs, actions"  # float32 blobs: (2,), (2, L, obs_dim), (2, L, act_dim)
+
+
 class PreferenceDB:
     """The labelled pairs D: both segments' (raw obs, action), the label mu = P(first preferred), the true returns
     (for diagnostics only), and per member a Poisson(1) bootstrap count: a count of 0, chance 1/e, puts the pair
-    in that member's held-out validation set (Sec. 2.2.3: bootstrap resamples, 1/e held out)."""
+    in that member's held-out validation set (Sec. 2.2.3: bootstrap resamples, 1/e held out).
+    Every label lives first in an SQLite file, committed before it counts, so that no label is lost when a run is
+    killed; `sync` then loads the rows it has not seen. The human teacher's web page writes rows from its own thread."""
 
-    def __init__(self, capacity, segment_length, obs_dim, act_dim, ensemble_size):
-        self.size = 0
-        self.obs = torch.zeros(capacity, 2, segment_length, obs_dim)
-        self.actions = torch.zeros(capacity, 2, segment_length, act_dim)
-        self.mu = torch.zeros(capacity)
-        self.true_returns = torch.zeros(capacity, 2)
-        self.counts = torch.zeros(capacity, ensemble_size)
+    def __init__(self, path, segment_length, obs_dim, act_dim, ensemble_size):
+        self.path, self.shape = path, {"segment_length": segment_length, "obs_dim": obs_dim, "act_dim": act_dim}
+        self.obs = torch.zeros(0, 2, segment_length, obs_dim)
+        self.actions = torch.zeros(0, 2, segment_length, act_dim)
+        self.mu, self.true_returns = torch.zeros(0), torch.zeros(0, 2)
+        self.counts = torch.zeros(0, ensemble_size)
+        self.last_row = 0
+        with self.connect() as con:
+            con.execute("CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value INTEGER)")
+            con.execute("CREATE TABLE IF NOT EXISTS labels (id INTEGER PRIMARY KEY, time REAL, teacher TEXT, "
+                        "mu REAL, true_returns BLOB, obs BLOB, actions BLOB)")  # fmt: skip
+            con.executemany("INSERT OR IGNORE INTO meta VALUES (?, ?)", self.shape.items())
+        self.check(path)
 
     def __len__(self):
-        return self.size
+        return len(self.mu)
 
-    def add(self, obs, actions, mu, true_returns):
-        new = slice(self.size, self.size + len(mu))
-        self.obs[new], self.actions[new], self.mu[new], self.true_returns[new] = obs, actions, mu, true_returns
-        self.counts[new] = torch.poisson(torch.ones(len(mu), self.counts.shape[1]))
-        self.size += len(mu)
-        starved = self.counts[: self.size].sum(0) == 0  # every member needs at least one training pair
-        self.counts[self.size - 1, starved] = 1
+    @contextlib.contextmanager
+    def connect(self, path=None):
+        """A connection that commits at the end of the `with` block (or rolls back on an error), then closes."""
+        con = sqlite3.connect(f"file:{path}?mode=ro" if path else self.path, uri=bool(path), timeout=60)
+        try:
+            with con:
+                yield con
+        finally:
+            con.close()
 
-    def state_dict(self):
-        n = self.size
-        return {"obs": self.obs[:n], "actions": self.actions[:n], "mu": self.mu[:n],
-                "true_returns": self.true_returns[:n], "counts": self.counts[:n]}  # fmt: skip
+    def check(self, path):
+        """Raises ValueError, with what to do, unless `path` is a preference database of segments of this shape."""
+        try:
+            with self.connect(path) as con:
+                shape = dict(con.execute("SELECT key, value FROM meta").fetchall())
+                con.execute(f"SELECT id, {LABEL_COLUMNS} FROM labels LIMIT 1").fetchall()
+        except sqlite3.Error as e:
+            raise ValueError(f"{path} is not a preference database written by this script ({e})") from e
+        if shape != self.shape:
+            raise ValueError(f"{path} holds segments of {shape}, this run needs {self.shape}")
+
+    def persist(self, obs, actions, mu, true_returns, teacher):
+        """Commits labelled pairs to disk; safe to call from any thread."""
+        rows = [(time.time(), teacher, float(m), *(np.asarray(x, np.float32).tobytes() for x in (r, o, a)))
+                for o, a, m, r in zip(obs, actions, mu, true_returns, strict=True)]  # fmt: skip
+        with self.connect() as con:
+            con.executemany(f"INSERT INTO labels ({LABEL_COLUMNS}) VALUES (?, ?, ?, ?, ?, ?)", rows)
+
+    def copy_from(self, path):
+        """Adds every label of another run's database (`--preferences`)."""
+        self.check(path)
+        with self.connect() as con:
+            con.execute("ATTACH DATABASE ? AS earlier", (f"file:{path}?mode=ro",))
+            con.execute(f"INSERT INTO labels ({LABEL_COLUMNS}) SELECT {LABEL_COLUMNS} FROM earlier.labels ORDER BY id")
+
+    def sync(self):
+        """Loads the rows committed since the last call; returns how many."""
+        with self.connect() as con:
+            rows = con.execute("SELECT id, mu, true_returns, obs, actions FROM labels WHERE id > ? ORDER BY id",
+                               (self.last_row,)).fetchall()  # fmt: skip
+        if not rows:
+            return 0
+        ids, mu, true_returns, obs, actions = zip(*rows, strict=True)
+
+        def load(blobs, like):
+            return torch.from_numpy(np.stack([np.frombuffer(b, np.float32) for b in blobs])).view(-1, *like.shape[1:])
+
+        self.obs = torch.cat([self.obs, load(obs, self.obs)])
+        self.actions = torch.cat([self.actions, load(actions, self.actions)])
+        self.true_returns = torch.cat([self.true_returns, load(true_returns, self.true_returns)])
+        self.mu = torch.cat([self.mu, torch.tensor(mu, dtype=torch.float32)])
+        self.counts = torch.cat([self.counts, torch.poisson(torch.ones(len(rows), self.counts.shape[1]))])
+        starved = self.counts.sum(0) == 0  # every member needs at least one training pair
+        self.counts[-1, starved] = 1
+        self.last_row = ids[-1]
+        return len(rows)
+
+    def add(self, obs, actions, mu, true_returns, teacher="oracle"):
+        self.persist(obs.numpy(), actions.numpy(), mu.numpy(), true_returns.numpy(), teacher)
+        self.sync()
 
 
 def train_reward_ensemble(reward_ensemble, optimizer, db, l2_coef, num_updates, batch_size, label_noise, device):
@@ -401,31 +495,32 @@ def train_reward_ensemble(reward_ensemble, optimizer, db, l2_coef, num_updates, 
 # Query picker
 # ---------------------------------------------------------------------------------------------------------------
 class SegmentPool:
-    """The latest rollouts, raw, from which candidate segments are cut; a segment never spans an episode end."""
+    """The latest rollouts, raw, from which candidate segments are cut; a segment never spans an episode end.
+    Simulator states are kept only for the human teacher, to draw the clips (zero-width otherwise)."""
 
     def __init__(self, num_rollouts: int, segment_length: int):
         self.rollouts = deque(maxlen=num_rollouts)
         self.segment_length = segment_length
 
-    def add(self, raw_obs, actions, true_rewards, episode_ends):
+    def add(self, raw_obs, actions, true_rewards, sim_states, episode_ends):
         num_steps, L = raw_obs.shape[0], self.segment_length
         ends_before = torch.cat([torch.zeros_like(episode_ends[:1]), episode_ends.cumsum(0)])  # (T+1, E)
         # start t is valid when no episode ends on steps t .. t+L-2 (it may end on the segment's last step)
         ends_inside = ends_before[L - 1 : num_steps] - ends_before[: num_steps - L + 1]
         starts = (ends_inside == 0).nonzero()  # (m, 2): step, env
-        self.rollouts.append((raw_obs.cpu(), actions.cpu(), true_rewards.cpu(), starts.cpu()))
+        self.rollouts.append((raw_obs.cpu(), actions.cpu(), true_rewards.cpu(), sim_states.cpu(), starts.cpu()))
 
     def sample_pairs(self, num_pairs: int):
-        """Uniform over valid segments of the pool: obs (n, 2, L, D), actions (n, 2, L, A), true rewards (n, 2, L)."""
-        obs, actions, rewards, starts = zip(*self.rollouts, strict=True)
-        obs, actions, rewards = torch.stack(obs), torch.stack(actions), torch.stack(rewards)
+        """Uniform over valid segments of the pool: obs (n, 2, L, D), actions (n, 2, L, A), true rewards (n, 2, L),
+        simulator states (n, 2, L, S)."""
+        *columns, starts = zip(*self.rollouts, strict=True)
         starts = torch.cat([torch.nn.functional.pad(s, (1, 0), value=i) for i, s in enumerate(starts)])
         picked = starts[torch.randint(len(starts), (2 * num_pairs,))]
         rollout, env = picked[:, :1], picked[:, 2:]
         steps = picked[:, 1:2] + torch.arange(self.segment_length)
         pair = (num_pairs, 2, self.segment_length)
-        return (obs[rollout, steps, env].view(*pair, -1), actions[rollout, steps, env].view(*pair, -1),
-                rewards[rollout, steps, env].view(pair))  # fmt: skip
+        obs, actions, rewards, states = (torch.stack(c)[rollout, steps, env] for c in columns)
+        return obs.view(*pair, -1), actions.view(*pair, -1), rewards.view(pair), states.view(*pair, -1)
 
 
 def pick_queries(reward_ensemble, seg_obs, seg_actions, num_queries, query_selection):
@@ -494,6 +589,22 @@ class Agent(nn.Module):
         return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.critic(x)
 
 
+def save_checkpoint(path: str, **state):
+    """Written beside the old one, then renamed over it: a run killed while saving keeps its last checkpoint."""
+    torch.save(state, f"{path}.tmp")
+    os.replace(f"{path}.tmp", path)
+
+
+def load_checkpoint(run_dir: str) -> dict:
+    path = os.path.join(run_dir, "checkpoint.pt")
+    if not os.path.exists(path):
+        fail(f"no checkpoint at {path}: --resume takes the folder of a run of this script, runs/<run_name>")
+    try:
+        return torch.load(path, weights_only=False)
+    except Exception as e:
+        fail(f"{path} cannot be read ({e}); the run's labels are safe in its preferences.sqlite, see --preferences")
+
+
 def evaluate_policy(agent, obs_rms, env_id, episodes, seed, device):
     """True returns of the deterministic policy on the standard env, with its own termination."""
     env = gym.wrappers.ClipAction(gym.make(env_id))
@@ -515,9 +626,18 @@ def evaluate_policy(agent, obs_rms, env_id, episodes, seed, device):
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
+    if args.resume:
+        if args.preferences:
+            fail("--resume continues a run with its own labels; --preferences starts a new one: give one of them")
+        checkpoint = load_checkpoint(args.resume)
+        args = Args(**(checkpoint["args"] | {"resume": args.resume}))
+    if args.capture_video or args.teacher == "human":
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; read when mujoco is first imported
     check_args(args)
     preferences = args.reward_source == "pref"
     run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = args.resume.rstrip("/") if args.resume else f"runs/{run_name}"
+    run_name = os.path.basename(run_dir)
     if args.track:
         import wandb
 
@@ -525,9 +645,7 @@ if __name__ == "__main__":
             project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
             config=vars(args), name=run_name, monitor_gym=True, save_code=True,
         )  # fmt: skip
-    if args.capture_video:
-        os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering
-    writer = SummaryWriter(f"runs/{run_name}")
+    writer = SummaryWriter(run_dir)
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in vars(args).items()),
@@ -557,8 +675,26 @@ if __name__ == "__main__":
         reward_ensemble = RewardEnsemble(obs_dim, act_dim, args.ensemble_size, args.reward_dropout).to(device)
         reward_optimizer = optim.Adam(reward_ensemble.parameters(), lr=args.reward_learning_rate)
         l2_coef = torch.full((args.ensemble_size,), args.reward_l2, device=device)
-        db = PreferenceDB(args.num_labels, args.segment_length, obs_dim, act_dim, args.ensemble_size)
+        try:
+            db_path = f"{run_dir}/preferences.sqlite"
+            db = PreferenceDB(db_path, args.segment_length, obs_dim, act_dim, args.ensemble_size)
+            if args.preferences:
+                db.copy_from(args.preferences)
+        except ValueError as e:
+            fail(str(e))
+        db.sync()
         pool = SegmentPool(args.num_random_iterations, args.segment_length)
+        state_dim = envs.call("state_vector")[0].shape[0] if args.teacher == "human" else 0
+        if args.teacher == "human":
+            import labeling  # optional machinery, not the algorithm
+
+            teacher = labeling.HumanTeacher(
+                lambda: SegmentRenderer(args.env_id),
+                lambda pair, mu: db.persist([pair[0]], [pair[1]], [mu], [pair[2]], "human"),
+                args.label_host, args.label_port,
+            )  # fmt: skip
+            port = teacher.url.rsplit(":", 1)[1]
+            print(f"label at {teacher.url}  (ssh -L {port}:127.0.0.1:{port} host, from a laptop)", flush=True)
 
     # ALGO Logic: Storage setup
     obs = torch.zeros((args.num_steps, args.num_envs, obs_dim)).to(device)
@@ -570,18 +706,35 @@ if __name__ == "__main__":
     terminations = torch.zeros((args.num_steps, args.num_envs)).to(device)
     episode_ends = torch.zeros((args.num_steps, args.num_envs)).to(device)
     values = torch.zeros((args.num_steps, args.num_envs)).to(device)
+    sim_states = torch.zeros((args.num_steps, args.num_envs, state_dim if preferences else 0))
     discounted_return = np.zeros(args.num_envs)
     learned_return = np.zeros(args.num_envs)
 
     # TRY NOT TO MODIFY: start the game
-    global_step = 0
-    start_time = time.time()
-    next_raw_obs, _ = envs.reset(seed=args.seed)
-    envs.action_space.seed(args.seed)
+    global_step, start_iteration = 0, 0
+    if args.resume:
+        start_iteration, global_step = checkpoint["iteration"], checkpoint["global_step"]
+        agent.load_state_dict(checkpoint["agent"]), optimizer.load_state_dict(checkpoint["optimizer"])
+        obs_rms, return_rms = checkpoint["obs_rms"], checkpoint["return_rms"]
+        discounted_return = checkpoint["discounted"]
+        if preferences:
+            reward_ensemble.load_state_dict(checkpoint["reward_ensemble"]), l2_coef.copy_(checkpoint["l2_coef"])
+            reward_optimizer.load_state_dict(checkpoint["reward_optimizer"])
+        print(f"resumed {run_dir} at global_step={global_step}" + (f" with {len(db)} labels" if preferences else ""))
+    start_time, start_step = time.time(), global_step
+    next_raw_obs, _ = envs.reset(seed=args.seed + start_iteration)
+    envs.action_space.seed(args.seed + start_iteration)
     next_done = torch.zeros(args.num_envs).to(device)
     rl_total_steps = (args.num_iterations - args.num_random_iterations) * args.batch_size
 
-    for iteration in range(1, args.num_iterations + 1):
+    for iteration in range(start_iteration + 1, args.num_iterations + 1):
+        # what `--resume` needs, as it was after the previous iteration; the labels are on disk already
+        save_checkpoint(
+            f"{run_dir}/checkpoint.pt", args=vars(args), iteration=iteration - 1, global_step=global_step,
+            agent=agent.state_dict(), optimizer=optimizer.state_dict(), obs_rms=obs_rms, return_rms=return_rms,
+            discounted=discounted_return, **(dict(reward_ensemble=reward_ensemble.state_dict(), l2_coef=l2_coef,
+            reward_optimizer=reward_optimizer.state_dict()) if preferences else {}),
+        )  # fmt: skip
         rl_iteration = iteration - args.num_random_iterations  # <= 0 while the initial policy collects labels
         if args.anneal_lr and rl_iteration > 0:
             frac = 1.0 - (rl_iteration - 1.0) / (args.num_iterations - args.num_random_iterations)
@@ -592,6 +745,8 @@ if __name__ == "__main__":
             obs_rms.update(next_raw_obs)
             next_obs = torch.tensor(normalize_obs(next_raw_obs, obs_rms), dtype=torch.float32, device=device)
             obs[step], raw_obs[step], dones[step] = next_obs, torch.tensor(next_raw_obs, device=device), next_done
+            if sim_states.shape[-1]:  # what the human teacher's clips are drawn from
+                sim_states[step] = torch.tensor(np.stack(envs.call("state_vector")))
 
             # ALGO LOGIC: action logic
             with torch.no_grad():
@@ -616,21 +771,39 @@ if __name__ == "__main__":
         # PREFERENCES: ask the teacher for the labels the schedule wants now, refit the reward, relabel the rollout
         if preferences:
             executed_actions = torch.max(torch.min(actions, action_high), action_low)
-            pool.add(raw_obs, executed_actions, true_rewards, episode_ends)
-            if rl_iteration >= 0:
+            pool.add(raw_obs, executed_actions, true_rewards, sim_states, episode_ends)
+            last_print = 0.0
+            while rl_iteration >= 0:
                 wanted = labels_wanted(
                     rl_iteration * args.batch_size, rl_total_steps, args.num_labels, args.initial_label_fraction,
                     args.label_schedule_horizon,
                 )  # fmt: skip
-                num_new = wanted - len(db)
+                db.sync()  # the human's answers since the last rollout, from disk
+                num_new = wanted - len(db) - (teacher.waiting() if args.teacher == "human" else 0)
                 if num_new > 0:
-                    cand_obs, cand_actions, cand_rewards = pool.sample_pairs(num_new * args.candidate_multiplier)
+                    cand_obs, cand_actions, cand_rewards, cand_states = pool.sample_pairs(
+                        num_new * args.candidate_multiplier
+                    )
                     picked = pick_queries(
                         reward_ensemble, cand_obs.to(device), cand_actions.to(device), num_new, args.query_selection
                     )
                     true_segment_returns = cand_rewards[picked].sum(-1)
-                    labels = oracle_label(true_segment_returns)
-                    db.add(cand_obs[picked], cand_actions[picked], labels, true_segment_returns)
+                    if args.teacher == "human":  # asynchronous (Sec. 2.1): RL goes on while the rater labels
+                        for i, segment_returns in zip(picked, true_segment_returns, strict=True):
+                            pair = (cand_obs[i].numpy(), cand_actions[i].numpy(), segment_returns.numpy())
+                            teacher.ask(pair, cand_states[i].numpy())
+                    else:
+                        labels = oracle_label(true_segment_returns)
+                        db.add(cand_obs[picked], cand_actions[picked], labels, true_segment_returns)
+                if args.teacher != "human" or rl_iteration > 0 or len(db) >= wanted:
+                    break
+                # the initial labels are the reward model's first training set: RL waits for them (App. A.1)
+                teacher.status.update(labels=len(db), wanted=wanted, message="RL waits for the initial labels.")
+                if time.time() - last_print > 30:
+                    print(f"waiting for the initial labels before RL starts: {len(db)}/{wanted}, at {teacher.url}")
+                    last_print = time.time()
+                time.sleep(0.5)
+            if rl_iteration >= 0:
                 # pre-training before RL: epochs over the initial labels; later a few updates per rollout
                 rounds = [math.ceil(len(db) / args.reward_batch_size)] * args.pretrain_epochs
                 for num_updates in rounds if rl_iteration == 0 else [args.reward_updates]:
@@ -644,8 +817,11 @@ if __name__ == "__main__":
                 writer.add_scalar("reward/val_loss", val_loss.mean().item(), global_step)
                 writer.add_scalar("reward/val_accuracy", val_accuracy.mean().item(), global_step)
                 writer.add_scalar("reward/l2_coef", l2_coef.mean().item(), global_step)
+                if args.teacher == "human":
+                    teacher.status.update(labels=len(db), wanted=wanted, val_accuracy=val_accuracy.mean().item(),
+                                          message="RL is running; labels are welcome at any time.")  # fmt: skip
             if rl_iteration <= 0:  # the initial policy only collects experience for the first labels
-                sps = int(global_step / (time.time() - start_time))
+                sps = int((global_step - start_step) / (time.time() - start_time))
                 print(f"global_step={global_step}, random-policy phase, SPS={sps}")
                 continue
             correlation = torch.corrcoef(torch.stack([rewards.flatten(), true_rewards.flatten()]))[0, 1]
@@ -758,7 +934,7 @@ if __name__ == "__main__":
         writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
         writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
         writer.add_scalar("losses/explained_variance", explained_var, global_step)
-        sps = int(global_step / (time.time() - start_time))
+        sps = int((global_step - start_step) / (time.time() - start_time))
         labels = f", labels={len(db)}, reward_val_accuracy={val_accuracy.mean().item():.3f}" if preferences else ""
         print(f"global_step={global_step}, SPS={sps}{labels}")
         writer.add_scalar("charts/SPS", sps, global_step)
@@ -771,13 +947,15 @@ if __name__ == "__main__":
               f"mean={np.mean(eval_returns):.1f} std={np.std(eval_returns):.1f}")  # fmt: skip
 
     if args.save_model:
-        model_path = f"runs/{run_name}/{args.exp_name}.cleanrl_model"
+        model_path = f"{run_dir}/{args.exp_name}.cleanrl_model"
         checkpoint = {"args": vars(args), "agent": agent.state_dict(),
                       "obs_rms": {"mean": obs_rms.mean, "var": obs_rms.var, "count": obs_rms.count}}  # fmt: skip
-        if preferences:
-            checkpoint.update(reward_ensemble=reward_ensemble.state_dict(), preferences=db.state_dict())
+        if preferences:  # the preference database is already on disk, next to it
+            checkpoint.update(reward_ensemble=reward_ensemble.state_dict())
         torch.save(checkpoint, model_path)
         print(f"model saved to {model_path}")
 
+    if preferences and args.teacher == "human":
+        teacher.close()
     envs.close()
     writer.close()

@@ -1,6 +1,7 @@
 """Smoke runs of prefppo_continuous.py on real MuJoCo envs, and a short test that reward learning works."""
 
 import math
+import sqlite3
 
 import gymnasium as gym
 import numpy as np
@@ -36,12 +37,15 @@ def test_preference_run_logs_and_saves(run_script, tmp_path, env_id):
     assert logged["reward/labels"][-1] == 12  # the whole budget, spent by the end
     assert logged["reward/labels"][0] == 3  # 25% before RL starts
     checkpoint = torch.load(next(run_dir.glob("*.cleanrl_model")), weights_only=False)
-    assert checkpoint["preferences"]["mu"].shape == (12,)
-    segment_length = {"Hopper-v5": 60, "HalfCheetah-v5": 30}[env_id]
-    obs_dim = gym.make(env_id).observation_space.shape[0]
-    assert checkpoint["preferences"]["obs"].shape == (12, 2, segment_length, obs_dim)
-    assert set(checkpoint["preferences"]["mu"].tolist()) <= {0.0, 0.5, 1.0}
     assert "agent" in checkpoint and "reward_ensemble" in checkpoint
+    segment_length = {"Hopper-v5": 60, "HalfCheetah-v5": 30}[env_id]
+    env = gym.make(env_id)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    db = PreferenceDB(str(run_dir / "preferences.sqlite"), segment_length, obs_dim, act_dim, 3)
+    assert db.sync() == 12
+    assert db.obs.shape == (12, 2, segment_length, obs_dim)
+    assert set(db.mu.tolist()) <= {0.0, 0.5, 1.0}
+    assert torch.equal(db.mu, oracle_label(db.true_returns))  # stored with the returns they were judged by
 
 
 @pytest.mark.parametrize("env_id", ["Hopper-v5", "HalfCheetah-v5"])
@@ -67,13 +71,14 @@ def test_same_seed_same_run_on_cpu(run_script, tmp_path):
     for name in ["a", "b"]:
         run_script("prefppo_continuous.py", *flags, "--exp-name", name)
         checkpoint = torch.load(next((tmp_path / "runs").glob(f"*{name}*/*.cleanrl_model")), weights_only=False)
-        weights.append(checkpoint)
+        labels = sqlite3.connect(next((tmp_path / "runs").glob(f"*{name}*/preferences.sqlite")))
+        weights.append(checkpoint | {"labels": labels.execute("SELECT mu, obs FROM labels").fetchall()})
     for key, value in weights[0]["agent"].items():
         assert torch.equal(value, weights[1]["agent"][key]), key
-    assert torch.equal(weights[0]["preferences"]["mu"], weights[1]["preferences"]["mu"])
+    assert weights[0]["labels"] == weights[1]["labels"]
 
 
-def test_reward_model_learns_from_oracle_labels():
+def test_reward_model_learns_from_oracle_labels(tmp_path):
     """Oracle labels on random HalfCheetah rollouts: the ensemble reaches 85% accuracy on fresh pairs."""
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
@@ -90,14 +95,15 @@ def test_reward_model_learns_from_oracle_labels():
             rollout["rewards"].append(reward), rollout["ends"].append(terminated or truncated)
             if terminated or truncated:
                 obs, _ = env.reset()
-        pool.add(*(torch.tensor(np.array(v), dtype=torch.float32).unsqueeze(1) for v in rollout.values()))
+        columns = [torch.tensor(np.array(v), dtype=torch.float32).unsqueeze(1) for v in rollout.values()]
+        pool.add(*columns[:3], torch.zeros(2048, 1, 0), columns[3])  # no simulator states: no human teacher
 
     num_labels = 300
     ensemble = RewardEnsemble(obs_dim, act_dim, ensemble_size=3, dropout=0.0)
     optimizer = torch.optim.Adam(ensemble.parameters(), lr=3e-4)
     l2_coef = torch.full((3,), 1e-3)
-    db = PreferenceDB(num_labels, length, obs_dim, act_dim, 3)
-    seg_obs, seg_actions, seg_rewards = pool.sample_pairs(num_labels)
+    db = PreferenceDB(str(tmp_path / "preferences.sqlite"), length, obs_dim, act_dim, 3)
+    seg_obs, seg_actions, seg_rewards, _ = pool.sample_pairs(num_labels)
     db.add(seg_obs, seg_actions, oracle_label(seg_rewards.sum(-1)), seg_rewards.sum(-1))
     val_accuracies = []
     for _ in range(100):
@@ -106,7 +112,7 @@ def test_reward_model_learns_from_oracle_labels():
         )
         val_accuracies.append(val_accuracy.mean().item())
 
-    seg_obs, seg_actions, seg_rewards = pool.sample_pairs(1000)
+    seg_obs, seg_actions, seg_rewards, _ = pool.sample_pairs(1000)
     mu = oracle_label(seg_rewards.sum(-1))
     ensemble.eval()
     with torch.no_grad():

@@ -101,8 +101,8 @@ def test_schedule_starts_at_a_quarter_and_spends_the_budget():
     assert half - 350 > 1400 - half
 
 
-def test_bootstrap_holds_out_one_over_e():
-    db = PreferenceDB(20000, 2, 1, 1, 3)
+def test_bootstrap_holds_out_one_over_e(tmp_path):
+    db = PreferenceDB(str(tmp_path / "preferences.sqlite"), 2, 1, 1, 3)
     db.add(torch.zeros(20000, 2, 2, 1), torch.zeros(20000, 2, 2, 1), torch.ones(20000), torch.zeros(20000, 2))
     held_out = (db.counts == 0).float().mean(0)
     assert held_out.tolist() == pytest.approx([math.exp(-1)] * 3, abs=0.015)
@@ -126,8 +126,9 @@ def test_pool_segments_never_cross_an_episode_end():
     episode = torch.cat([torch.zeros(1, num_envs), ends.cumsum(0)[:-1]])  # episode index of each step
     obs = torch.stack([torch.arange(num_steps).float().expand(num_envs, -1).T, episode], -1)  # (step, episode)
     pool = SegmentPool(1, length)
-    pool.add(obs, torch.zeros(num_steps, num_envs, 1), torch.zeros(num_steps, num_envs), ends)
-    seg_obs, _, _ = pool.sample_pairs(500)
+    pool.add(obs, torch.zeros(num_steps, num_envs, 1), torch.zeros(num_steps, num_envs), obs, ends)
+    seg_obs, _, _, seg_states = pool.sample_pairs(500)
+    assert torch.equal(seg_states, seg_obs)  # simulator states travel with their steps
     steps, episodes = seg_obs[..., 0], seg_obs[..., 1]
     assert (episodes == episodes[..., :1]).all()  # one episode per segment
     assert (steps[..., 1:] - steps[..., :-1] == 1).all()  # consecutive steps
