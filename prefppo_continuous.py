@@ -950,8 +950,8 @@ if __name__ == "__main__":
         model_path = f"{run_dir}/{args.exp_name}.cleanrl_model"
         checkpoint = {"args": vars(args), "agent": agent.state_dict(),
                       "obs_rms": {"mean": obs_rms.mean, "var": obs_rms.var, "count": obs_rms.count}}  # fmt: skip
-        if preferences:  # the preference database is already on disk, next to it
-            checkpoint.update(reward_ensemble=reward_ensemble.state_dict())
+        if preferences:  # the preference database is already on disk, next to it; counts: who trained on which pair
+            checkpoint.update(reward_ensemble=reward_ensemble.state_dict(), bootstrap_counts=db.counts)
         torch.save(checkpoint, model_path)
         print(f"model saved to {model_path}")
 

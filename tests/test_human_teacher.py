@@ -1,0 +1,228 @@
+"""The human teacher: a real run's labeling page in headless Chromium, bad requests, and a run killed with kill -9
+in the middle of labeling, then resumed. Each run is tiny and real: HalfCheetah-v5, MuJoCo rendering with EGL."""
+
+import json
+import os
+import re
+import shutil
+import signal
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import pytest
+import torch
+from conftest import REPO, assert_one_line_error
+
+from prefppo_continuous import PreferenceDB, RewardEnsemble
+
+# 16 labels: 4 before RL starts, from two random-policy rollouts of 128 steps (2 x 30 steps x 4 segments); then RL.
+TINY_HUMAN = ["--env-id", "HalfCheetah-v5", "--teacher", "human", "--label-port", "0", "--num-labels", "16",
+              "--num-steps", "128", "--num-minibatches", "2", "--update-epochs", "1", "--total-timesteps", "768",
+              "--pretrain-epochs", "100", "--eval-episodes", "0", "--save-model"]  # fmt: skip
+OBS_DIM, ACT_DIM, SEGMENT = 17, 6, 30
+
+
+class Run:
+    """A script running in the background; its output is collected by a thread so that it never blocks."""
+
+    def __init__(self, cwd: Path, *args: str):
+        env = dict(os.environ, OMP_NUM_THREADS="1", MUJOCO_GL="egl", PYTHONUNBUFFERED="1")
+        self.proc = subprocess.Popen(
+            [sys.executable, str(REPO / "prefppo_continuous.py"), "--no-cuda", *args], cwd=cwd, env=env,
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        )  # fmt: skip
+        self.lines: list[str] = []
+        threading.Thread(target=lambda: self.lines.extend(self.proc.stdout), daemon=True).start()
+        self.url = re.search(r"label at (http://\S+)", self.wait_for("label at ")).group(1)
+
+    @property
+    def output(self) -> str:
+        return "".join(self.lines)
+
+    def wait_for(self, text: str, timeout: float = 180) -> str:
+        deadline = time.time() + timeout
+        while time.time() < deadline:
+            line = next((line for line in self.lines if text in line), None)
+            if line is not None:
+                return line
+            assert self.proc.poll() is None or text in self.output, self.output[-3000:]
+            time.sleep(0.2)
+        raise AssertionError(f"no {text!r} within {timeout} s:\n{self.output[-3000:]}")
+
+    def finish(self, timeout: float = 300) -> str:
+        assert self.proc.wait(timeout) == 0, self.output[-3000:]
+        time.sleep(0.2)
+        return self.output
+
+    def request(self, path: str, body: bytes | None = None, content_type="application/json"):
+        """(status, parsed JSON or raw bytes)."""
+        headers = {"Content-Type": content_type} if body is not None else {}
+        try:
+            with urllib.request.urlopen(urllib.request.Request(self.url + path, body, headers), timeout=30) as reply:
+                status, data = reply.status, reply.read()
+        except urllib.error.HTTPError as e:
+            status, data = e.code, e.read()
+        try:
+            return status, json.loads(data)
+        except ValueError:
+            return status, data
+
+    def answer(self, query_id: str, answer: str):
+        return self.request("/api/answer", json.dumps({"id": query_id, "answer": answer}).encode())
+
+    def next_query(self, timeout: float = 180) -> str:
+        """The id of the oldest query whose clips are ready."""
+        deadline = time.time() + timeout
+        while time.time() < deadline:
+            status, query = self.request("/api/query")
+            assert status == 200
+            if query["id"]:
+                return query["id"]
+            time.sleep(0.3)
+        raise AssertionError("no query became ready")
+
+
+def stored_labels(run_dir: Path) -> list[tuple]:
+    with sqlite3.connect(run_dir / "preferences.sqlite") as con:
+        return con.execute("SELECT id, teacher, mu, obs, actions FROM labels ORDER BY id").fetchall()
+
+
+def test_chromium_shows_two_playing_clips_and_answers_reach_the_reward_model(tmp_path):
+    from playwright.sync_api import sync_playwright
+
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    assert chromium, "the browser test needs Debian's chromium package: apt-get install chromium"
+    run = Run(tmp_path, *TINY_HUMAN)
+    with sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=chromium, args=["--no-sandbox"])
+        page = browser.new_page()
+        page.goto(run.url)
+        # clicks and keys: left, right, can't tell, equal, left; can't tell is dropped, so 4 labels are saved
+        answers = [("click", "#btn-left"), ("key", "ArrowRight"), ("key", "4"), ("click", "#btn-equal"), ("key", "1")]
+        previous = None
+        for kind, what in answers:
+            page.wait_for_function(
+                """previous => current && current !== previous && ["left", "right"].every(side => {
+                       const video = document.getElementById(side);
+                       return !video.paused && video.readyState >= 2 && video.currentTime > 0 && video.videoWidth > 0;
+                   })""",
+                arg=previous, timeout=180_000,
+            )  # fmt: skip
+            previous = page.evaluate("current")
+            page.click(what) if kind == "click" else page.keyboard.press(what)
+            page.wait_for_function("text => document.getElementById('message').textContent !== ''", arg="")
+        status = page.evaluate("fetch('/api/status').then(r => r.json())")
+        browser.close()
+    assert status["labels"] >= 3 and status["wanted"] >= 4  # the page's progress line has the schedule's numbers
+    output = run.finish()
+    assert "waiting for the initial labels before RL starts: 0/4" in output
+
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    labels = stored_labels(run_dir)
+    assert [(teacher, mu) for _, teacher, mu, _, _ in labels] == [("human", 1.0), ("human", 0.0), ("human", 0.5),
+                                                                   ("human", 1.0)]  # fmt: skip
+    # the reward ensemble the run saved was trained on these answers: every member agrees with each decided answer
+    # in its bootstrap resample (a member does not train on the pairs it holds out for validation)
+    db = PreferenceDB(str(run_dir / "preferences.sqlite"), SEGMENT, OBS_DIM, ACT_DIM, 3)
+    db.sync()
+    ensemble = RewardEnsemble(OBS_DIM, ACT_DIM, 3, 0.0)
+    model = torch.load(next(run_dir.glob("*.cleanrl_model")), weights_only=False)
+    ensemble.load_state_dict(model["reward_ensemble"])
+    ensemble.eval()
+    with torch.no_grad():
+        returns = ensemble.segment_returns(db.obs, db.actions)  # (members, pairs, 2)
+    agrees = (returns[..., 0] > returns[..., 1]).float() == db.mu
+    trained_on = (model["bootstrap_counts"].T > 0) & (db.mu != 0.5)
+    assert trained_on.sum() >= 3 and agrees[trained_on].all(), (returns, db.mu, model["bootstrap_counts"])
+
+
+def test_bad_requests_get_4xx_and_change_nothing(tmp_path):
+    run = Run(tmp_path, *TINY_HUMAN)
+    query_id = run.next_query()
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    before = stored_labels(run_dir)
+    assert before == []
+    bad = [
+        (run.request("/api/answer", b"{not json"), 400),
+        (run.request("/api/answer", b'["left"]'), 400),
+        (run.request("/api/answer", json.dumps({"id": query_id}).encode()), 400),
+        (run.answer(query_id, "up"), 400),
+        (run.answer("0" * 32, "left"), 404),
+        (run.request("/api/answer", json.dumps({"id": query_id, "answer": "left", "pad": "x" * 4096}).encode()), 413),
+        (run.request("/api/answer", f"id={query_id}&answer=left".encode(), "application/x-www-form-urlencoded"), 400),
+        (run.request("/../../etc/passwd"), 404),
+        (run.request("/prefppo_continuous.py"), 404),
+        (run.request(f"/clip/{query_id}/2"), 404),
+        (run.request(f"/clip/{'0' * 32}/0"), 404),
+        (run.request("/api/answer"), 405),  # GET
+    ]
+    assert [status for (status, _), _ in bad] == [wanted for _, wanted in bad]
+    assert stored_labels(run_dir) == before
+    status, clip = run.request(f"/clip/{query_id}/0")
+    assert status == 200 and clip[:4] == b"\x1a\x45\xdf\xa3"  # a WebM (EBML) file
+
+    assert run.answer(query_id, "left") == (200, {"saved": True, "id": query_id})
+    assert len(stored_labels(run_dir)) == 1
+    for answer in ["left", "right"]:  # a second answer to the same query
+        assert run.answer(query_id, answer)[0] == 409
+    assert [mu for _, _, mu, _, _ in stored_labels(run_dir)] == [1.0]
+    run.proc.kill()
+
+
+def test_kill_9_while_labeling_then_resume_keeps_every_label_and_continues(tmp_path):
+    run = Run(tmp_path, *TINY_HUMAN)
+    acknowledged = []
+    for answer in ["left", "right", "equal"]:
+        query_id = run.next_query()
+        assert run.answer(query_id, answer)[0] == 200
+        acknowledged.append({"left": 1.0, "right": 0.0, "equal": 0.5}[answer])
+    os.kill(run.proc.pid, signal.SIGKILL)
+    run.proc.wait()
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    kept = stored_labels(run_dir)
+    assert [mu for _, _, mu, _, _ in kept] == acknowledged
+
+    resumed = Run(tmp_path, "--resume", f"runs/{run_dir.name}")
+    assert "with 3 labels" in resumed.wait_for("resumed ")
+    assert resumed.answer(resumed.next_query(), "right")[0] == 200  # the fourth initial label: RL starts
+    output = resumed.finish()
+    assert "global_step=768, SPS=" in output  # it ran to the end of the schedule
+    labels = stored_labels(run_dir)
+    assert labels[:3] == kept and [mu for _, _, mu, _, _ in labels] == [*acknowledged, 0.0]
+    assert len(list((tmp_path / "runs").iterdir())) == 1  # the same run, continued in its own folder
+
+    # --preferences: a new oracle run starts from these labels and adds its own to its own database
+    new_run = subprocess.run(
+        [sys.executable, str(REPO / "prefppo_continuous.py"), "--no-cuda", "--env-id", "HalfCheetah-v5",
+         "--num-labels", "8", "--num-steps", "128", "--total-timesteps", "768", "--pretrain-epochs", "5",
+         "--eval-episodes", "0", "--exp-name", "reuse", "--preferences", str(run_dir / "preferences.sqlite")],
+        cwd=tmp_path, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"), timeout=300,
+    )  # fmt: skip
+    assert new_run.returncode == 0, new_run.stderr[-3000:]
+    (new_dir,) = (tmp_path / "runs").glob("*reuse*")
+    new_labels = stored_labels(new_dir)
+    assert [row[1:] for row in new_labels[:4]] == [row[1:] for row in labels]
+    assert len(new_labels) == 8 and {row[1] for row in new_labels[4:]} == {"oracle"}
+
+
+@pytest.mark.parametrize("problem", ["not a database", "other env", "resume and preferences", "no checkpoint"])
+def test_bad_label_files_and_resume_give_one_line_errors(run_script, tmp_path, problem):
+    bad = tmp_path / "bad.sqlite"
+    if problem == "not a database":
+        bad.write_bytes(b"these are not labels" * 100)
+        args, message = ["--preferences", str(bad)], "is not a preference database"
+    elif problem == "other env":
+        PreferenceDB(str(bad), SEGMENT, OBS_DIM, ACT_DIM, 3)  # HalfCheetah-v5's segments, for a Hopper-v5 run
+        args, message = ["--preferences", str(bad)], "holds segments of"
+    elif problem == "resume and preferences":
+        args, message = ["--resume", "runs/x", "--preferences", str(bad)], "give one of them"
+    else:
+        args, message = ["--resume", str(tmp_path / "nowhere")], "no checkpoint at"
+    tiny = ["--env-id", "Hopper-v5", "--num-labels", "8", "--num-steps", "128", "--total-timesteps", "768"]
+    assert_one_line_error(run_script("prefppo_continuous.py", *tiny, *args, check=False), message)
