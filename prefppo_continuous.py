@@ -86,6 +86,9 @@ class Args:
     """`pref`: PPO on the reward learned from preferences; `env`: plain PPO on the env's true reward (the baseline)"""
     fixed_horizon: bool | None = None
     """fixed-horizon episodes, unhealthy states penalised instead of ended (App. A); default: on for `pref` only"""
+    fall_reset: bool = False
+    """with fixed horizon: a fall resets the env with no done signal (as App. A.2 resets Atari games), and the oracle
+    counts it as losing a whole episode's healthy bonus (as its Atari oracle penalises a game over)"""
     num_labels: int = 1400
     """the label budget: preference queries answered over the whole run"""
     segment_length: int | None = None
@@ -207,15 +210,15 @@ class FixedHorizon(gym.Wrapper):
     reward information) and pays the reward the oracle judges by, where being unhealthy is penalised instead.
     Always reports the return the *standard* env would have given, for evaluation against published PPO numbers."""
 
-    def __init__(self, env: gym.Env, fixed_horizon: bool):
+    def __init__(self, env: gym.Env, fixed_horizon: bool, fall_reset: bool = False):
         super().__init__(env)
-        self.fixed_horizon = fixed_horizon
+        self.fixed_horizon, self.fall_reset = fixed_horizon, fixed_horizon and fall_reset
         self.teacher_reward = TEACHER_REWARD.get(env.spec.name) if fixed_horizon else None
         self.healthy_reward = getattr(env.unwrapped, "_healthy_reward", 0.0)
 
     def reset(self, **kwargs):
         self.standard_return, self.standard_length, self.standard_done = 0.0, 0, False
-        self.training_return = 0.0
+        self.training_return, self.steps = 0.0, 0
         return self.env.reset(**kwargs)
 
     def step(self, action):
@@ -229,6 +232,11 @@ class FixedHorizon(gym.Wrapper):
         if self.teacher_reward is not None:
             # instead of termination, a state where the standard env would have ended costs its healthy bonus
             reward = info[self.teacher_reward] + (self.healthy_reward if healthy else -self.healthy_reward)
+        self.steps += 1
+        if self.fall_reset and not healthy:
+            reward -= self.healthy_reward * (self.spec.max_episode_steps - 1)
+            obs, _ = self.env.reset()  # the inner time limit restarts; the fixed horizon counts on
+        truncated = truncated or (self.fall_reset and self.steps >= self.spec.max_episode_steps)
         self.training_return += float(reward)
         if self.fixed_horizon:
             terminated = False
@@ -248,14 +256,14 @@ def make_mujoco(env_id: str, fixed_horizon: bool, **kwargs) -> gym.Env:
     return gym.make(env_id, **kwargs)
 
 
-def make_env(env_id, idx, capture_video, run_name, fixed_horizon):
+def make_env(env_id, idx, capture_video, run_name, fixed_horizon, fall_reset=False):
     def thunk():
         if capture_video and idx == 0:
             env = make_mujoco(env_id, fixed_horizon, render_mode="rgb_array")
             env = gym.wrappers.RecordVideo(env, f"videos/{run_name}")
         else:
             env = make_mujoco(env_id, fixed_horizon)
-        env = FixedHorizon(env, fixed_horizon)
+        env = FixedHorizon(env, fixed_horizon, fall_reset)
         return gym.wrappers.ClipAction(env)
 
     return thunk
@@ -661,7 +669,10 @@ if __name__ == "__main__":
     # env setup: fixed-horizon episodes for preference learning (App. A), by default the standard env for the baseline.
     # SAME_STEP autoreset keeps every stored step a real transition (gymnasium 1.x defaults to NEXT_STEP).
     envs = gym.vector.SyncVectorEnv(
-        [make_env(args.env_id, i, args.capture_video, run_name, args.fixed_horizon) for i in range(args.num_envs)],
+        [
+            make_env(args.env_id, i, args.capture_video, run_name, args.fixed_horizon, args.fall_reset)
+            for i in range(args.num_envs)
+        ],
         autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
     )
     obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]

@@ -32,6 +32,8 @@ CONFIGS = {
     "pref350": ["--num-labels", "350"],
     # diagnostic: the standard env's termination reaches the learner (leaks reward, see pitfalls; not the default)
     "pref1400-term": ["--num-labels", "1400", "--fixed-horizon", "False"],
+    # diagnostic: a fall resets the env without a done signal, as Atari games are reset (App. A.2)
+    "pref1400-fallreset": ["--num-labels", "1400", "--fall-reset"],
 }
 FIELDS = ["env_id", "config", "seed", "total_timesteps", "final_return_last10", "eval_return_mean", "eval_return_std",
           "training_return_last10", "sps", "wall_time_s", "labels_used", "reward_val_accuracy",

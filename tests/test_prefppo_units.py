@@ -166,6 +166,25 @@ def test_training_env_never_terminates_and_reports_the_standard_return():
     assert fixed_return < -500  # lying on the ground for most of the episode costs 1 per step, less what it crawls
 
 
+def test_fall_reset_restarts_a_fallen_hopper_without_a_done_and_penalises_the_fall():
+    actions = np.random.default_rng(0).uniform(-1, 1, (1000, 3))
+    env = FixedHorizon(make_mujoco("Hopper-v5", fixed_horizon=True), fixed_horizon=True, fall_reset=True)
+    env.reset(seed=3)
+    falls = 0
+    for t, action in enumerate(actions):
+        obs, reward, terminated, truncated, info = env.step(action)
+        fell = not env.unwrapped.is_healthy or reward < -900
+        if reward < -900:  # the fall: a whole episode's healthy bonus lost (999 x 1, less its own -1), then a reset
+            falls += 1
+            assert reward == pytest.approx(info["reward_forward"] - 1000)
+            assert obs[0] == pytest.approx(1.25, abs=0.01)  # standing again: the initial torso height
+        assert not fell or reward < -900  # never lying on the ground
+        assert not terminated
+        assert truncated == (t == 999)  # the fixed horizon counts on across resets
+    assert falls > 10  # a random Hopper falls every few dozen steps
+    assert info["standard_length"] < 200  # and the standard return is still the first life's
+
+
 @pytest.mark.parametrize(
     "flags, message",
     [
