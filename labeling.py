@@ -8,6 +8,7 @@ the page is told it was saved. Answers: left, right, equal, or can't tell, which
 
 import logging
 import queue
+import socket
 import threading
 import traceback
 import uuid
@@ -47,6 +48,8 @@ class HumanTeacher:
         self.render_thread = threading.Thread(target=self._render_loop, daemon=True)
         self.render_thread.start()
         logging.getLogger("werkzeug").setLevel(logging.ERROR)  # no access log in the training output
+        if port:  # a port in use raises OSError here; werkzeug would print two lines and exit
+            socket.create_server((host, port)).close()
         self.server = make_server(host, port, self._app(), threaded=True)
         self.url = f"http://{host}:{self.server.server_port}"
         threading.Thread(target=self.server.serve_forever, daemon=True).start()

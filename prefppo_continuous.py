@@ -699,11 +699,16 @@ if __name__ == "__main__":
         if args.teacher == "human":
             import labeling  # optional machinery, not the algorithm
 
-            teacher = labeling.HumanTeacher(
-                lambda: SegmentRenderer(args.env_id),
-                lambda pair, mu: db.persist([pair[0]], [pair[1]], [mu], [pair[2]], "human"),
-                args.label_host, args.label_port,
-            )  # fmt: skip
+            try:
+                teacher = labeling.HumanTeacher(
+                    lambda: SegmentRenderer(args.env_id),
+                    lambda pair, mu: db.persist([pair[0]], [pair[1]], [mu], [pair[2]], "human"),
+                    args.label_host, args.label_port,
+                )  # fmt: skip
+            except OSError as e:
+                fail(
+                    f"the labeling page cannot listen on {args.label_host}:{args.label_port} ({e}); try --label-port 0"
+                )
             port = teacher.url.rsplit(":", 1)[1]
             print(f"label at {teacher.url}  (ssh -L {port}:127.0.0.1:{port} host, from a laptop)", flush=True)
 

@@ -6,6 +6,7 @@ import os
 import re
 import shutil
 import signal
+import socket
 import sqlite3
 import subprocess
 import sys
@@ -211,10 +212,15 @@ def test_kill_9_while_labeling_then_resume_keeps_every_label_and_continues(tmp_p
     assert len(new_labels) == 8 and {row[1] for row in new_labels[4:]} == {"oracle"}
 
 
-@pytest.mark.parametrize("problem", ["not a database", "other env", "resume and preferences", "no checkpoint"])
-def test_bad_label_files_and_resume_give_one_line_errors(run_script, tmp_path, problem):
+@pytest.mark.parametrize(
+    "problem", ["not a database", "other env", "resume and preferences", "no checkpoint", "port in use"]
+)
+def test_bad_label_files_resume_and_port_give_one_line_errors(run_script, tmp_path, problem):
     bad = tmp_path / "bad.sqlite"
-    if problem == "not a database":
+    busy = socket.create_server(("127.0.0.1", 0))
+    if problem == "port in use":
+        args, message = ["--teacher", "human", "--label-port", str(busy.getsockname()[1])], "cannot listen on"
+    elif problem == "not a database":
         bad.write_bytes(b"these are not labels" * 100)
         args, message = ["--preferences", str(bad)], "is not a preference database"
     elif problem == "other env":
@@ -226,3 +232,4 @@ def test_bad_label_files_and_resume_give_one_line_errors(run_script, tmp_path, p
         args, message = ["--resume", str(tmp_path / "nowhere")], "no checkpoint at"
     tiny = ["--env-id", "Hopper-v5", "--num-labels", "8", "--num-steps", "128", "--total-timesteps", "768"]
     assert_one_line_error(run_script("prefppo_continuous.py", *tiny, *args, check=False), message)
+    busy.close()
