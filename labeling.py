@@ -37,8 +37,8 @@ class HumanTeacher:
     """Queries wait in a render queue, then in `ready` until answered. `render(frames) -> (frames, fps)` runs in the
     render thread, which is made by `make_render()` there (an OpenGL context belongs to the thread that made it)."""
 
-    def __init__(self, make_render, save_label, host="127.0.0.1", port=8765):
-        self.make_render, self.save_label = make_render, save_label
+    def __init__(self, make_render, save_label, host="127.0.0.1", port=8765, max_waiting=10):
+        self.make_render, self.save_label, self.max_waiting = make_render, save_label, max_waiting
         self.to_render: queue.Queue[Query] = queue.Queue()
         self.ready: dict[str, Query] = {}  # insertion order: the oldest query is asked first
         self.answered: set[str] = set()

@@ -795,7 +795,9 @@ if __name__ == "__main__":
                     args.label_schedule_horizon,
                 )  # fmt: skip
                 db.sync()  # the human's answers since the last rollout, from disk
-                num_new = wanted - len(db) - (teacher.waiting() if args.teacher == "human" else 0)
+                num_new = wanted - len(db)
+                if args.teacher == "human":  # a few queries waiting at most: the rater gets fresh ones, not a backlog
+                    num_new = min(num_new, teacher.max_waiting) - teacher.waiting()
                 if num_new > 0:
                     cand_obs, cand_actions, cand_rewards, cand_states = pool.sample_pairs(
                         num_new * args.candidate_multiplier
