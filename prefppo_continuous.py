@@ -1,8 +1,10 @@
 # PPO on MuJoCo with a reward learned from preferences: Christiano et al., "Deep reinforcement learning from human
 # preferences", NeurIPS 2017 (arXiv:1706.03741). The PPO part follows CleanRL's ppo_continuous_action.py.
+import contextlib
 import math
 import os
 import random
+import sqlite3
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -38,6 +40,8 @@ class Args:
     """whether to capture videos of the agent's performance (check out `videos` folder)"""
     save_model: bool = False
     """whether to save the policy, the reward ensemble and the preference database into `runs/{run_name}`"""
+    resume: str | None = None
+    """continue a stopped or killed run from its folder `runs/<run_name>`, with that run's arguments"""
 
     # Algorithm specific arguments
     env_id: str = "Hopper-v5"
@@ -82,6 +86,9 @@ class Args:
     """`pref`: PPO on the reward learned from preferences; `env`: plain PPO on the env's true reward (the baseline)"""
     fixed_horizon: bool | None = None
     """fixed-horizon episodes, unhealthy states penalised instead of ended (App. A); default: on for `pref` only"""
+    fall_reset: bool = False
+    """with fixed horizon: a fall resets the env with no done signal (as App. A.2 resets Atari games), and the oracle
+    counts it as losing a whole episode's healthy bonus (as its Atari oracle penalises a game over)"""
     num_labels: int = 1400
     """the label budget: preference queries answered over the whole run"""
     segment_length: int | None = None
@@ -117,8 +124,9 @@ class Args:
     """`comparison`: Bradley-Terry on the labels; `regression`: MSE to the segments' true returns (Sec. 3.3 "target")"""
 
     # Simulated teachers of B-Pref (Lee et al. 2021): a preset, and overrides of its parameters
-    teacher: Literal["oracle", "stoc", "mistake", "skip", "equal", "myopic"] = "oracle"
-    """who answers the queries: the paper's oracle (the higher true return wins) or a B-Pref preset, see TEACHERS"""
+    teacher: Literal["oracle", "stoc", "mistake", "skip", "equal", "myopic", "human"] = "oracle"
+    """who answers the queries: the paper's oracle (the higher true return wins), a B-Pref preset (see TEACHERS), or
+    `human`: you, on a web page (see README)"""
     teacher_beta: float | None = None
     """rationality: labels drawn with P[first] = sigmoid(beta (R1 - R2)); inf always picks the better (None: preset)"""
     teacher_gamma: float | None = None
@@ -129,6 +137,12 @@ class Args:
     """skip: queries with both returns below this fraction of a typical segment return are dropped (None: preset)"""
     teacher_equal: float | None = None
     """equal: returns closer than this fraction of a typical segment return are labelled 0.5 (None: preset)"""
+    label_host: str = "127.0.0.1"
+    """`--teacher human`: the address the labeling page listens on (the default is reachable from this machine only)"""
+    label_port: int = 8765
+    """`--teacher human`: the labeling page's port (0 picks a free one)"""
+    preferences: str | None = None
+    """start with the labels of an earlier run's preference database, `runs/<run_name>/preferences.sqlite`"""
 
     # Offline data: queries cut from recorded trajectories, some of known reward (format in the README)
     offline_dataset: str | None = None
@@ -182,8 +196,8 @@ def check_args(args: Args) -> None:
     if args.num_iterations < 1:
         fail(f"--total-timesteps {args.total_timesteps} is less than one rollout ({args.batch_size} steps)")
     if args.reward_source == "env":
-        if args.offline_dataset or args.anchor_fraction:
-            fail("--offline-dataset and --anchor-fraction need --reward-source pref")
+        if args.offline_dataset or args.anchor_fraction or args.teacher != "oracle" or args.preferences:
+            fail("--offline-dataset, --anchor-fraction, --teacher and --preferences need --reward-source pref")
         return
     if not 0 <= args.anchor_fraction < 1 or (args.anchor_fraction and not args.offline_dataset):
         fail(f"--anchor-fraction {args.anchor_fraction} needs --offline-dataset and must be in [0, 1)")
@@ -203,8 +217,12 @@ def check_args(args: Args) -> None:
         )
     if min(args.teacher_skip, args.teacher_equal) < 0:
         fail(f"--teacher-skip {args.teacher_skip} and --teacher-equal {args.teacher_equal} must be >= 0")
-    if args.reward_loss == "regression" and any(getattr(args, f"teacher_{k}") != v for k, v in ORACLE.items()):
+    if args.reward_loss == "regression" and (
+        args.teacher == "human" or any(getattr(args, f"teacher_{k}") != v for k, v in ORACLE.items())
+    ):
         fail("--reward-loss regression fits the true segment returns, which only the oracle teacher gives")
+    if args.teacher == "human" and args.offline_dataset:
+        fail("--teacher human needs clips, drawn from simulator states that an --offline-dataset does not hold")
     if not 0 < args.initial_label_fraction <= 1:
         fail(f"--initial-label-fraction must be in (0, 1] (1: all labels before RL), got {args.initial_label_fraction}")
     if args.query_selection == "diverse" and not 1 <= args.diverse_multiplier <= args.candidate_multiplier:
@@ -246,15 +264,15 @@ class FixedHorizon(gym.Wrapper):
     reward information) and pays the reward the oracle judges by, where being unhealthy is penalised instead.
     Always reports the return the *standard* env would have given, for evaluation against published PPO numbers."""
 
-    def __init__(self, env: gym.Env, fixed_horizon: bool):
+    def __init__(self, env: gym.Env, fixed_horizon: bool, fall_reset: bool = False):
         super().__init__(env)
-        self.fixed_horizon = fixed_horizon
+        self.fixed_horizon, self.fall_reset = fixed_horizon, fixed_horizon and fall_reset
         self.teacher_reward = TEACHER_REWARD.get(env.spec.name) if fixed_horizon else None
         self.healthy_reward = getattr(env.unwrapped, "_healthy_reward", 0.0)
 
     def reset(self, **kwargs):
         self.standard_return, self.standard_length, self.standard_done = 0.0, 0, False
-        self.training_return = 0.0
+        self.training_return, self.steps = 0.0, 0
         return self.env.reset(**kwargs)
 
     def step(self, action):
@@ -268,6 +286,11 @@ class FixedHorizon(gym.Wrapper):
         if self.teacher_reward is not None:
             # instead of termination, a state where the standard env would have ended costs its healthy bonus
             reward = info[self.teacher_reward] + (self.healthy_reward if healthy else -self.healthy_reward)
+        self.steps += 1
+        if self.fall_reset and not healthy:
+            reward -= self.healthy_reward * (self.spec.max_episode_steps - 1)
+            obs, _ = self.env.reset()  # the inner time limit restarts; the fixed horizon counts on
+        truncated = truncated or (self.fall_reset and self.steps >= self.spec.max_episode_steps)
         self.training_return += float(reward)
         if self.fixed_horizon:
             terminated = False
@@ -287,17 +310,38 @@ def make_mujoco(env_id: str, fixed_horizon: bool, **kwargs) -> gym.Env:
     return gym.make(env_id, **kwargs)
 
 
-def make_env(env_id, idx, capture_video, run_name, fixed_horizon):
+def make_env(env_id, idx, capture_video, run_name, fixed_horizon, fall_reset=False):
     def thunk():
         if capture_video and idx == 0:
             env = make_mujoco(env_id, fixed_horizon, render_mode="rgb_array")
             env = gym.wrappers.RecordVideo(env, f"videos/{run_name}")
         else:
             env = make_mujoco(env_id, fixed_horizon)
-        env = FixedHorizon(env, fixed_horizon)
+        env = FixedHorizon(env, fixed_horizon, fall_reset)
         return gym.wrappers.ClipAction(env)
 
     return thunk
+
+
+class SegmentRenderer:
+    """For the human teacher, in its render thread: draws a segment from its stored simulator states (qpos, qvel),
+    so the learner never renders; every k-th step, for a clip that plays at real speed."""
+
+    def __init__(self, env_id: str, size: int = 256, max_fps: float = 30.0):
+        self.env = gym.make(env_id, render_mode="rgb_array", width=size, height=size)
+        self.env.reset(seed=0)
+        self.sim = self.env.unwrapped
+        self.stride = max(1, round(1 / (self.sim.dt * max_fps)))
+
+    def __call__(self, states):
+        frames = []
+        for state in states[:: self.stride]:
+            self.sim.set_state(state[: self.sim.model.nq], state[self.sim.model.nq :])
+            frames.append(self.env.render())
+        return np.stack(frames), 1 / (self.sim.dt * self.stride)
+
+    def close(self):
+        self.env.close()
 
 
 def normalize_obs(raw_obs: np.ndarray, obs_rms: RunningMeanStd) -> np.ndarray:
@@ -388,39 +432,100 @@ def adapt_l2(l2_coef, train_loss, val_loss, factor=1.1):
     return torch.where(ratio > 1.5, l2_coef * factor, torch.where(ratio < 1.1, l2_coef / factor, l2_coef))
 
 
+# float32 blobs: true_returns (2,), obs (2, L, obs_dim), actions (2, L, act_dim), anchor_returns (2,), NaN if unknown
+LABEL_COLUMNS = "time, teacher, mu, true_returns, obs, actions, anchor_returns"
+
+
 class PreferenceDB:
     """The labelled pairs D: both segments' (raw obs, action), the label mu = P(first preferred), the true returns
     (for diagnostics only), and per member a Poisson(1) bootstrap count: a count of 0, chance 1/e, puts the pair
-    in that member's held-out validation set (Sec. 2.2.3: bootstrap resamples, 1/e held out)."""
+    in that member's held-out validation set (Sec. 2.2.3: bootstrap resamples, 1/e held out).
+    Every label lives first in an SQLite file, committed before it counts, so that no label is lost when a run is
+    killed; `sync` then loads the rows it has not seen. The human teacher's web page writes rows from its own thread."""
 
-    def __init__(self, capacity, segment_length, obs_dim, act_dim, ensemble_size):
-        self.size = 0
-        self.obs = torch.zeros(capacity, 2, segment_length, obs_dim)
-        self.actions = torch.zeros(capacity, 2, segment_length, act_dim)
-        self.mu = torch.zeros(capacity)
-        self.true_returns = torch.zeros(capacity, 2)
-        self.counts = torch.zeros(capacity, ensemble_size)
+    def __init__(self, path, segment_length, obs_dim, act_dim, ensemble_size):
+        self.path, self.shape = path, {"segment_length": segment_length, "obs_dim": obs_dim, "act_dim": act_dim}
+        self.obs = torch.zeros(0, 2, segment_length, obs_dim)
+        self.actions = torch.zeros(0, 2, segment_length, act_dim)
+        self.mu, self.true_returns = torch.zeros(0), torch.zeros(0, 2)
         # Known-reward anchors, apart from the labels: the true return a segment is known to have, NaN where unknown
-        self.anchor_returns = torch.full((capacity, 2), math.nan)
+        self.anchor_returns = torch.zeros(0, 2)
+        self.counts = torch.zeros(0, ensemble_size)
+        self.last_row = 0
+        with self.connect() as con:
+            con.execute("CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value INTEGER)")
+            con.execute("CREATE TABLE IF NOT EXISTS labels (id INTEGER PRIMARY KEY, time REAL, teacher TEXT, "
+                        "mu REAL, true_returns BLOB, obs BLOB, actions BLOB, anchor_returns BLOB)")  # fmt: skip
+            con.executemany("INSERT OR IGNORE INTO meta VALUES (?, ?)", self.shape.items())
+        self.check(path)
 
     def __len__(self):
-        return self.size
+        return len(self.mu)
 
-    def add(self, obs, actions, mu, true_returns, anchor_returns=None):
-        new = slice(self.size, self.size + len(mu))
-        self.obs[new], self.actions[new], self.mu[new], self.true_returns[new] = obs, actions, mu, true_returns
-        if anchor_returns is not None:
-            self.anchor_returns[new] = anchor_returns
-        self.counts[new] = torch.poisson(torch.ones(len(mu), self.counts.shape[1]))
-        self.size += len(mu)
-        starved = self.counts[: self.size].sum(0) == 0  # every member needs at least one training pair
-        self.counts[self.size - 1, starved] = 1
+    @contextlib.contextmanager
+    def connect(self, path=None):
+        """A connection that commits at the end of the `with` block (or rolls back on an error), then closes."""
+        con = sqlite3.connect(f"file:{path}?mode=ro" if path else self.path, uri=bool(path), timeout=60)
+        try:
+            with con:
+                yield con
+        finally:
+            con.close()
 
-    def state_dict(self):
-        n = self.size
-        return {"obs": self.obs[:n], "actions": self.actions[:n], "mu": self.mu[:n],
-                "true_returns": self.true_returns[:n], "counts": self.counts[:n],
-                "anchor_returns": self.anchor_returns[:n]}  # fmt: skip
+    def check(self, path):
+        """Raises ValueError, with what to do, unless `path` is a preference database of segments of this shape."""
+        try:
+            with self.connect(path) as con:
+                shape = dict(con.execute("SELECT key, value FROM meta").fetchall())
+                con.execute(f"SELECT id, {LABEL_COLUMNS} FROM labels LIMIT 1").fetchall()
+        except sqlite3.Error as e:
+            raise ValueError(f"{path} is not a preference database written by this script ({e})") from e
+        if shape != self.shape:
+            raise ValueError(f"{path} holds segments of {shape}, this run needs {self.shape}")
+
+    def persist(self, obs, actions, mu, true_returns, teacher, anchor_returns=None):
+        """Commits labelled pairs to disk; safe to call from any thread."""
+        if anchor_returns is None:
+            anchor_returns = np.full((len(mu), 2), np.nan)
+        rows = [(time.time(), teacher, float(m), *(np.asarray(x, np.float32).tobytes() for x in (r, o, a, k)))
+                for o, a, m, r, k in zip(obs, actions, mu, true_returns, anchor_returns, strict=True)]  # fmt: skip
+        with self.connect() as con:
+            con.executemany(f"INSERT INTO labels ({LABEL_COLUMNS}) VALUES (?, ?, ?, ?, ?, ?, ?)", rows)
+
+    def copy_from(self, path):
+        """Adds every label of another run's database (`--preferences`)."""
+        self.check(path)
+        with self.connect() as con:
+            con.execute("ATTACH DATABASE ? AS earlier", (f"file:{path}?mode=ro",))
+            con.execute(f"INSERT INTO labels ({LABEL_COLUMNS}) SELECT {LABEL_COLUMNS} FROM earlier.labels ORDER BY id")
+
+    def sync(self):
+        """Loads the rows committed since the last call; returns how many."""
+        with self.connect() as con:
+            rows = con.execute("SELECT id, mu, true_returns, obs, actions, anchor_returns FROM labels WHERE id > ? "
+                               "ORDER BY id", (self.last_row,)).fetchall()  # fmt: skip
+        if not rows:
+            return 0
+        ids, mu, true_returns, obs, actions, anchor_returns = zip(*rows, strict=True)
+
+        def load(blobs, like):
+            return torch.from_numpy(np.stack([np.frombuffer(b, np.float32) for b in blobs])).view(-1, *like.shape[1:])
+
+        self.obs = torch.cat([self.obs, load(obs, self.obs)])
+        self.actions = torch.cat([self.actions, load(actions, self.actions)])
+        self.true_returns = torch.cat([self.true_returns, load(true_returns, self.true_returns)])
+        self.anchor_returns = torch.cat([self.anchor_returns, load(anchor_returns, self.anchor_returns)])
+        self.mu = torch.cat([self.mu, torch.tensor(mu, dtype=torch.float32)])
+        self.counts = torch.cat([self.counts, torch.poisson(torch.ones(len(rows), self.counts.shape[1]))])
+        starved = self.counts.sum(0) == 0  # every member needs at least one training pair
+        self.counts[-1, starved] = 1
+        self.last_row = ids[-1]
+        return len(rows)
+
+    def add(self, obs, actions, mu, true_returns, anchor_returns=None, teacher="oracle"):
+        anchor_returns = None if anchor_returns is None else anchor_returns.numpy()
+        self.persist(obs.numpy(), actions.numpy(), mu.numpy(), true_returns.numpy(), teacher, anchor_returns)
+        self.sync()
 
 
 def train_reward_ensemble(
@@ -468,40 +573,41 @@ def train_reward_ensemble(
 # Query picker
 # ---------------------------------------------------------------------------------------------------------------
 class SegmentPool:
-    """The latest rollouts, raw, from which candidate segments are cut; a segment never spans an episode end."""
+    """The latest rollouts, raw, from which candidate segments are cut; a segment never spans an episode end.
+    Simulator states are kept only for the human teacher, to draw the clips (zero-width otherwise)."""
 
     def __init__(self, num_rollouts: int, segment_length: int):
         self.rollouts = deque(maxlen=num_rollouts)
         self.segment_length = segment_length
 
-    def add(self, raw_obs, actions, true_rewards, episode_ends):
+    def add(self, raw_obs, actions, true_rewards, sim_states, episode_ends):
         num_steps, L = raw_obs.shape[0], self.segment_length
         ends_before = torch.cat([torch.zeros_like(episode_ends[:1]), episode_ends.cumsum(0)])  # (T+1, E)
         # start t is valid when no episode ends on steps t .. t+L-2 (it may end on the segment's last step)
         ends_inside = ends_before[L - 1 : num_steps] - ends_before[: num_steps - L + 1]
         starts = (ends_inside == 0).nonzero()  # (m, 2): step, env
-        self.rollouts.append((raw_obs.cpu(), actions.cpu(), true_rewards.cpu(), starts.cpu()))
+        self.rollouts.append((raw_obs.cpu(), actions.cpu(), true_rewards.cpu(), sim_states.cpu(), starts.cpu()))
 
     def typical_return(self) -> float:
         """The true return of a segment at the pool's mean reward per step: B-Pref's scale for the skip and equal
         thresholds (its mean episode return x L / episode length, the same in fixed-horizon episodes)."""
-        return torch.cat([rewards.flatten() for _, _, rewards, _ in self.rollouts]).mean().item() * self.segment_length
+        return torch.cat([rewards.flatten() for _, _, rewards, *_ in self.rollouts]).mean().item() * self.segment_length
 
     def num_segments(self) -> int:
         return sum(len(starts) for *_, starts in self.rollouts)
 
     def sample_segments(self, num: int):
-        """Uniform over valid segments of the pool: obs (n, L, D), actions (n, L, A), true rewards (n, L)."""
-        obs, actions, rewards, starts = zip(*self.rollouts, strict=True)
-        obs, actions, rewards = torch.stack(obs), torch.stack(actions), torch.stack(rewards)
+        """Uniform over valid segments of the pool: obs (n, L, D), actions (n, L, A), true rewards (n, L), simulator
+        states (n, L, S)."""
+        *columns, starts = zip(*self.rollouts, strict=True)
         starts = torch.cat([torch.nn.functional.pad(s, (1, 0), value=i) for i, s in enumerate(starts)])
         picked = starts[torch.randint(len(starts), (num,))]
         rollout, env = picked[:, :1], picked[:, 2:]
         steps = picked[:, 1:2] + torch.arange(self.segment_length)
-        return obs[rollout, steps, env], actions[rollout, steps, env], rewards[rollout, steps, env]
+        return tuple(torch.stack(column)[rollout, steps, env] for column in columns)
 
     def sample_pairs(self, num_pairs: int):
-        """Pairs of segments: obs (n, 2, L, D), actions (n, 2, L, A), true rewards (n, 2, L)."""
+        """Pairs of segments: obs (n, 2, L, D), actions (n, 2, L, A), true rewards (n, 2, L), states (n, 2, L, S)."""
         return tuple(x.view(num_pairs, 2, *x.shape[1:]) for x in self.sample_segments(2 * num_pairs))
 
 
@@ -567,7 +673,8 @@ def offline_pools(dataset, segment_length: int, anchor_fraction: float):
     for chosen in (known & ~anchor, anchor):
         steps, pool = chosen[episode], SegmentPool(1, segment_length)
         if steps.sum() >= segment_length:
-            pool.add(*(dataset[name][steps].unsqueeze(1) for name in DATASET_FIELDS))
+            obs, actions, rewards, ends = (dataset[name][steps].unsqueeze(1) for name in DATASET_FIELDS)
+            pool.add(obs, actions, rewards, torch.zeros(len(obs), 1, 0), ends)  # no simulator states: no clips
         pools.append(pool if pool.rollouts and pool.num_segments() else None)
     if pools[0] is None or (anchor_fraction > 0 and pools[1] is None):
         fail(f"no episode of known reward in the dataset is {segment_length} steps long (--segment-length)")
@@ -663,20 +770,27 @@ def bpref_label(seg_rewards, typical_return, beta, gamma, eps, skip, equal):
     return mu[answered], answered
 
 
-def ask_teacher(args, reward_ensemble, db, pool, num_queries, device, anchor_pool=None):
+def ask_teacher(args, reward_ensemble, db, pool, num_queries, device, anchor_pool=None, human=None):
     """One round of queries: candidates cut from the pool, the picker's choice, the teacher's labels into D (skipped
     queries are dropped, Sec. 2.2: "can't tell"). With an anchor pool, the second segment of every pair is an anchor,
-    whose known return goes into D. Returns the number asked, skipped ones too (B-Pref counts them)."""
+    whose known return goes into D. A human teacher gets the queries on its page and answers them while RL goes on
+    (asynchronous, Sec. 2.1). Returns the number asked, skipped ones too (B-Pref counts them)."""
     num_candidates = num_queries * args.candidate_multiplier
     if anchor_pool is None:
-        cand_obs, cand_actions, cand_rewards = pool.sample_pairs(num_candidates)
+        cand_obs, cand_actions, cand_rewards, cand_states = pool.sample_pairs(num_candidates)
     else:
         pairs = zip(pool.sample_segments(num_candidates), anchor_pool.sample_segments(num_candidates), strict=True)
-        cand_obs, cand_actions, cand_rewards = (torch.stack(pair, 1) for pair in pairs)
+        cand_obs, cand_actions, cand_rewards, cand_states = (torch.stack(pair, 1) for pair in pairs)
     picked = pick_queries(
         reward_ensemble, cand_obs.to(device), cand_actions.to(device), num_queries, args.query_selection,
         args.diverse_multiplier, db.obs[: len(db)],
     )  # fmt: skip
+    if human is not None:  # what the page stores with the answer: the segments and their true returns
+        for i in picked:
+            human.ask(
+                (cand_obs[i].numpy(), cand_actions[i].numpy(), cand_rewards[i].sum(-1).numpy()), cand_states[i].numpy()
+            )
+        return len(picked)
     seg_rewards = cand_rewards[picked]
     mu, answered = bpref_label(
         seg_rewards, pool.typical_return(), args.teacher_beta, args.teacher_gamma, args.teacher_eps, args.teacher_skip,
@@ -687,7 +801,9 @@ def ask_teacher(args, reward_ensemble, db, pool, num_queries, device, anchor_poo
     if anchor_pool is not None:
         anchor_returns[:, 1] = true_returns[:, 1]
     if answered.any():
-        db.add(cand_obs[picked][answered], cand_actions[picked][answered], mu, true_returns, anchor_returns)
+        db.add(
+            cand_obs[picked][answered], cand_actions[picked][answered], mu, true_returns, anchor_returns, args.teacher
+        )
     return len(picked)
 
 
@@ -728,6 +844,22 @@ class Agent(nn.Module):
         return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.critic(x)
 
 
+def save_checkpoint(path: str, **state):
+    """Written beside the old one, then renamed over it: a run killed while saving keeps its last checkpoint."""
+    torch.save(state, f"{path}.tmp")
+    os.replace(f"{path}.tmp", path)
+
+
+def load_checkpoint(run_dir: str) -> dict:
+    path = os.path.join(run_dir, "checkpoint.pt")
+    if not os.path.exists(path):
+        fail(f"no checkpoint at {path}: --resume takes the folder of a run of this script, runs/<run_name>")
+    try:
+        return torch.load(path, weights_only=False)
+    except Exception as e:
+        fail(f"{path} cannot be read ({e}); the run's labels are safe in its preferences.sqlite, see --preferences")
+
+
 def evaluate_policy(agent, obs_rms, env_id, episodes, seed, device):
     """True returns of the deterministic policy on the standard env, with its own termination."""
     env = gym.wrappers.ClipAction(gym.make(env_id))
@@ -749,10 +881,19 @@ def evaluate_policy(agent, obs_rms, env_id, episodes, seed, device):
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
+    if args.resume:
+        if args.preferences:
+            fail("--resume continues a run with its own labels; --preferences starts a new one: give one of them")
+        checkpoint = load_checkpoint(args.resume)
+        args = Args(**(checkpoint["args"] | {"resume": args.resume}))
+    if args.capture_video or args.teacher == "human":
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; read when mujoco is first imported
     check_args(args)
     preferences = args.reward_source == "pref"
     dataset = load_dataset(args.offline_dataset, args.env_id) if args.offline_dataset else None  # checked up front
     run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = args.resume.rstrip("/") if args.resume else f"runs/{run_name}"
+    run_name = os.path.basename(run_dir)
     if args.track:
         import wandb
 
@@ -760,9 +901,7 @@ if __name__ == "__main__":
             project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
             config=vars(args), name=run_name, monitor_gym=True, save_code=True,
         )  # fmt: skip
-    if args.capture_video:
-        os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering
-    writer = SummaryWriter(f"runs/{run_name}")
+    writer = SummaryWriter(run_dir)
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in vars(args).items()),
@@ -778,12 +917,16 @@ if __name__ == "__main__":
     # env setup: fixed-horizon episodes for preference learning (App. A), by default the standard env for the baseline.
     # SAME_STEP autoreset keeps every stored step a real transition (gymnasium 1.x defaults to NEXT_STEP).
     envs = gym.vector.SyncVectorEnv(
-        [make_env(args.env_id, i, args.capture_video, run_name, args.fixed_horizon) for i in range(args.num_envs)],
+        [
+            make_env(args.env_id, i, args.capture_video, run_name, args.fixed_horizon, args.fall_reset)
+            for i in range(args.num_envs)
+        ],
         autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
     )
     obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
-    action_low = torch.tensor(envs.single_action_space.low, device=device)
-    action_high = torch.tensor(envs.single_action_space.high, device=device)
+    # the env's own bounds: gymnasium 1.x's ClipAction widens the vector env's action space to (-inf, inf)
+    action_low = torch.tensor(envs.envs[0].unwrapped.action_space.low, device=device)
+    action_high = torch.tensor(envs.envs[0].unwrapped.action_space.high, device=device)
     obs_rms, return_rms = RunningMeanStd(shape=(obs_dim,)), RunningMeanStd(shape=())
 
     agent = Agent(envs).to(device)
@@ -792,12 +935,35 @@ if __name__ == "__main__":
         reward_ensemble = RewardEnsemble(obs_dim, act_dim, args.ensemble_size, args.reward_dropout).to(device)
         reward_optimizer = optim.Adam(reward_ensemble.parameters(), lr=args.reward_learning_rate)
         l2_coef = torch.full((args.ensemble_size,), args.reward_l2, device=device)
-        db = PreferenceDB(args.num_labels, args.segment_length, obs_dim, act_dim, args.ensemble_size)
+        try:
+            db_path = f"{run_dir}/preferences.sqlite"
+            db = PreferenceDB(db_path, args.segment_length, obs_dim, act_dim, args.ensemble_size)
+            if args.preferences:
+                db.copy_from(args.preferences)
+        except ValueError as e:
+            fail(str(e))
+        db.sync()
         pool = SegmentPool(args.pool_rollouts, args.segment_length)
         if dataset is not None:
             offline_pool, anchor_pool = offline_pools(dataset, args.segment_length, args.anchor_fraction)
-        num_asked = 0  # queries put to the teacher: the budget counts skipped ones too (B-Pref)
+        num_asked = len(db)  # queries put to the teacher: the budget counts skipped ones too (B-Pref)
         train_loss = val_loss = val_accuracy = torch.full((args.ensemble_size,), math.nan)
+        state_dim = envs.call("state_vector")[0].shape[0] if args.teacher == "human" else 0
+        if args.teacher == "human":
+            import labeling  # optional machinery, not the algorithm
+
+            try:
+                teacher = labeling.HumanTeacher(
+                    lambda: SegmentRenderer(args.env_id),
+                    lambda pair, mu: db.persist([pair[0]], [pair[1]], [mu], [pair[2]], "human"),
+                    args.label_host, args.label_port,
+                )  # fmt: skip
+            except OSError as e:
+                fail(
+                    f"the labeling page cannot listen on {args.label_host}:{args.label_port} ({e}); try --label-port 0"
+                )
+            port = teacher.url.rsplit(":", 1)[1]
+            print(f"label at {teacher.url}  (ssh -L {port}:127.0.0.1:{port} host, from a laptop)", flush=True)
 
     # ALGO Logic: Storage setup
     obs = torch.zeros((args.num_steps, args.num_envs, obs_dim)).to(device)
@@ -809,20 +975,38 @@ if __name__ == "__main__":
     terminations = torch.zeros((args.num_steps, args.num_envs)).to(device)
     episode_ends = torch.zeros((args.num_steps, args.num_envs)).to(device)
     values = torch.zeros((args.num_steps, args.num_envs)).to(device)
+    sim_states = torch.zeros((args.num_steps, args.num_envs, state_dim if preferences else 0))
     discounted_return = np.zeros(args.num_envs)
     learned_return = np.zeros(args.num_envs)
 
     # TRY NOT TO MODIFY: start the game
-    global_step = 0
-    start_time = time.time()
-    next_raw_obs, _ = envs.reset(seed=args.seed)
-    envs.action_space.seed(args.seed)
+    global_step, start_iteration = 0, 0
+    if args.resume:
+        start_iteration, global_step = checkpoint["iteration"], checkpoint["global_step"]
+        agent.load_state_dict(checkpoint["agent"]), optimizer.load_state_dict(checkpoint["optimizer"])
+        obs_rms, return_rms = checkpoint["obs_rms"], checkpoint["return_rms"]
+        discounted_return = checkpoint["discounted"]
+        num_asked = max(checkpoint.get("num_asked", 0), len(db)) if preferences else 0
+        if preferences:
+            reward_ensemble.load_state_dict(checkpoint["reward_ensemble"]), l2_coef.copy_(checkpoint["l2_coef"])
+            reward_optimizer.load_state_dict(checkpoint["reward_optimizer"])
+        print(f"resumed {run_dir} at global_step={global_step}" + (f" with {len(db)} labels" if preferences else ""))
+    start_time, start_step = time.time(), global_step
+    next_raw_obs, _ = envs.reset(seed=args.seed + start_iteration)
+    envs.action_space.seed(args.seed + start_iteration)
     next_done = torch.zeros(args.num_envs).to(device)
     rl_total_steps = (args.num_iterations - args.num_random_iterations) * args.batch_size
     pretrain_iteration = max(args.num_random_iterations, 1)  # the last random-policy rollout, or the first rollout
     recorded = []  # the rollouts, for --save-dataset
 
-    for iteration in range(1, args.num_iterations + 1):
+    for iteration in range(start_iteration + 1, args.num_iterations + 1):
+        # what `--resume` needs, as it was after the previous iteration; the labels are on disk already
+        save_checkpoint(
+            f"{run_dir}/checkpoint.pt", args=vars(args), iteration=iteration - 1, global_step=global_step,
+            agent=agent.state_dict(), optimizer=optimizer.state_dict(), obs_rms=obs_rms, return_rms=return_rms,
+            discounted=discounted_return, **(dict(reward_ensemble=reward_ensemble.state_dict(), l2_coef=l2_coef,
+            reward_optimizer=reward_optimizer.state_dict(), num_asked=num_asked) if preferences else {}),
+        )  # fmt: skip
         rl_iteration = iteration - args.num_random_iterations  # <= 0 while the initial policy collects labels
         if args.anneal_lr and rl_iteration > 0:
             frac = 1.0 - (rl_iteration - 1.0) / (args.num_iterations - args.num_random_iterations)
@@ -833,6 +1017,8 @@ if __name__ == "__main__":
             obs_rms.update(next_raw_obs)
             next_obs = torch.tensor(normalize_obs(next_raw_obs, obs_rms), dtype=torch.float32, device=device)
             obs[step], raw_obs[step], dones[step] = next_obs, torch.tensor(next_raw_obs, device=device), next_done
+            if sim_states.shape[-1]:  # what the human teacher's clips are drawn from
+                sim_states[step] = torch.tensor(np.stack(envs.call("state_vector")))
 
             # ALGO LOGIC: action logic
             with torch.no_grad():
@@ -860,19 +1046,42 @@ if __name__ == "__main__":
 
         # PREFERENCES: ask the teacher for the labels the schedule wants now, refit the reward, relabel the rollout
         if preferences:
-            pool.add(raw_obs, executed_actions, true_rewards, episode_ends)
-            if rl_iteration >= 0:
-                if dataset is not None and iteration == pretrain_iteration:  # the initial labels, from the dataset
-                    initial = labels_wanted(
-                        0, rl_total_steps, args.num_labels, args.initial_label_fraction, args.label_schedule_horizon
-                    )
-                    num_asked += ask_teacher(args, reward_ensemble, db, offline_pool, initial, device, anchor_pool)
+            pool.add(raw_obs, executed_actions, true_rewards, sim_states, episode_ends)
+            if dataset is not None and iteration == pretrain_iteration:  # the initial labels, from the dataset
+                initial = labels_wanted(
+                    0, rl_total_steps, args.num_labels, args.initial_label_fraction, args.label_schedule_horizon
+                )
+                num_asked += ask_teacher(args, reward_ensemble, db, offline_pool, initial, device, anchor_pool)
+            last_print = 0.0
+            while rl_iteration >= 0:
                 wanted = labels_wanted(
                     rl_iteration * args.batch_size, rl_total_steps, args.num_labels, args.initial_label_fraction,
                     args.label_schedule_horizon,
                 )  # fmt: skip
-                if wanted > num_asked:
-                    num_asked += ask_teacher(args, reward_ensemble, db, pool, wanted - num_asked, device)
+                db.sync()  # the human's answers since the last rollout, from disk
+                if args.teacher == "human":  # a few queries waiting at most: the rater gets fresh ones, not a backlog
+                    num_new = min(wanted - len(db), teacher.max_waiting) - teacher.waiting()
+                else:
+                    num_new = wanted - num_asked
+                if num_new > 0:
+                    num_asked += ask_teacher(
+                        args,
+                        reward_ensemble,
+                        db,
+                        pool,
+                        num_new,
+                        device,
+                        human=teacher if args.teacher == "human" else None,
+                    )
+                if args.teacher != "human" or iteration != pretrain_iteration or len(db) >= wanted:
+                    break
+                # the initial labels are the reward model's first training set: RL waits for them (App. A.1)
+                teacher.status.update(labels=len(db), wanted=wanted, message="RL waits for the initial labels.")
+                if time.time() - last_print > 30:
+                    print(f"waiting for the initial labels before RL starts: {len(db)}/{wanted}, at {teacher.url}")
+                    last_print = time.time()
+                time.sleep(0.5)
+            if rl_iteration >= 0:
                 # pre-training before RL: epochs over the initial labels; later a few updates per rollout
                 rounds = [math.ceil(len(db) / args.reward_batch_size)] * args.pretrain_epochs
                 rounds = rounds if iteration == pretrain_iteration else [args.reward_updates]
@@ -888,8 +1097,11 @@ if __name__ == "__main__":
                 writer.add_scalar("reward/val_loss", val_loss.mean().item(), global_step)
                 writer.add_scalar("reward/val_accuracy", val_accuracy.mean().item(), global_step)
                 writer.add_scalar("reward/l2_coef", l2_coef.mean().item(), global_step)
+                if args.teacher == "human":
+                    teacher.status.update(labels=len(db), wanted=wanted, val_accuracy=val_accuracy.mean().item(),
+                                          message="RL is running; labels are welcome at any time.")  # fmt: skip
             if rl_iteration <= 0:  # the initial policy only collects experience for the first labels
-                sps = int(global_step / (time.time() - start_time))
+                sps = int((global_step - start_step) / (time.time() - start_time))
                 print(f"global_step={global_step}, random-policy phase, SPS={sps}")
                 continue
             correlation = torch.corrcoef(torch.stack([rewards.flatten(), true_rewards.flatten()]))[0, 1]
@@ -1002,7 +1214,7 @@ if __name__ == "__main__":
         writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
         writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
         writer.add_scalar("losses/explained_variance", explained_var, global_step)
-        sps = int(global_step / (time.time() - start_time))
+        sps = int((global_step - start_step) / (time.time() - start_time))
         labels = f", labels={len(db)}, reward_val_accuracy={val_accuracy.mean().item():.3f}" if preferences else ""
         print(f"global_step={global_step}, SPS={sps}{labels}")
         writer.add_scalar("charts/SPS", sps, global_step)
@@ -1019,13 +1231,15 @@ if __name__ == "__main__":
         print(f"dataset of {len(recorded) * args.batch_size} steps saved to {args.save_dataset}")
 
     if args.save_model:
-        model_path = f"runs/{run_name}/{args.exp_name}.cleanrl_model"
+        model_path = f"{run_dir}/{args.exp_name}.cleanrl_model"
         checkpoint = {"args": vars(args), "agent": agent.state_dict(),
                       "obs_rms": {"mean": obs_rms.mean, "var": obs_rms.var, "count": obs_rms.count}}  # fmt: skip
-        if preferences:
-            checkpoint.update(reward_ensemble=reward_ensemble.state_dict(), preferences=db.state_dict())
+        if preferences:  # the preference database is already on disk, next to it; counts: who trained on which pair
+            checkpoint.update(reward_ensemble=reward_ensemble.state_dict(), bootstrap_counts=db.counts)
         torch.save(checkpoint, model_path)
         print(f"model saved to {model_path}")
 
+    if preferences and args.teacher == "human":
+        teacher.close()
     envs.close()
     writer.close()

@@ -2,6 +2,7 @@
 (issue 6), each against values known in advance."""
 
 import math
+import sqlite3
 
 import numpy as np
 import pytest
@@ -191,7 +192,7 @@ def constructed_segments(num_pairs, length=10):
     return obs, torch.zeros(num_pairs, 2, length, 1), (2 * obs[..., 0] + 1).sum(-1)
 
 
-def fit_constructed(loss):
+def fit_constructed(loss, tmp_path):
     """An ensemble fitted to 400 oracle-labelled pairs by `loss`: comparisons, comparisons where the second segment
     of every pair is an anchor of known return, or regression on the true returns. Returns its mean predicted
     returns on 500 fresh pairs (held out, of known return) and their true returns."""
@@ -200,7 +201,7 @@ def fit_constructed(loss):
     anchor_returns = torch.full_like(returns, math.nan)
     if loss == "anchors":
         anchor_returns[:, 1] = returns[:, 1]
-    db = PreferenceDB(400, 10, 2, 1, 3)
+    db = PreferenceDB(str(tmp_path / "preferences.sqlite"), 10, 2, 1, 3)
     db.add(obs, actions, oracle_label(returns), returns, anchor_returns)
     ensemble = RewardEnsemble(obs_dim=2, act_dim=1, ensemble_size=3, dropout=0.0)
     optimizer, l2_coef = torch.optim.Adam(ensemble.parameters(), lr=3e-3), torch.full((3,), 1e-3)
@@ -212,8 +213,8 @@ def fit_constructed(loss):
 
 
 @pytest.mark.parametrize("loss", ["comparisons", "anchors", "regression"])
-def test_anchors_and_regression_pin_the_returns_where_comparisons_fit_only_their_order(loss):
-    predicted, returns = fit_constructed(loss)  # true returns: mean 10, std 3.7
+def test_anchors_and_regression_pin_the_returns_where_comparisons_fit_only_their_order(loss, tmp_path):
+    predicted, returns = fit_constructed(loss, tmp_path)  # true returns: mean 10, std 3.7
     error = predicted - returns
     rmse, bias = error.pow(2).mean().sqrt().item(), error.mean().item()
     order = ((predicted[:, 0] > predicted[:, 1]) == (returns[:, 0] > returns[:, 1])).float().mean().item()
@@ -247,6 +248,16 @@ def test_impossible_ablation_flags_give_one_line_error(run_script, flags, messag
     assert_one_line_error(run_script("prefppo_continuous.py", *flags, check=False, timeout=120), message)
 
 
+def stored_preferences(run_dir):
+    """The run's preference database, loaded."""
+    path = run_dir / "preferences.sqlite"
+    with sqlite3.connect(path) as con:
+        shape = dict(con.execute("SELECT key, value FROM meta").fetchall())
+    db = PreferenceDB(str(path), shape["segment_length"], shape["obs_dim"], shape["act_dim"], 3)
+    db.sync()
+    return db
+
+
 def make_dataset(run_script, tmp_path, name="data.npz"):
     """A dataset written by one run (plain PPO on HalfCheetah, 2,048 steps), as a user would make one."""
     run_script("prefppo_continuous.py", *TINY[:2], "--total-timesteps", "2048", *TINY[4:], "--reward-source", "env",
@@ -274,11 +285,11 @@ def test_offline_labels_pretrain_the_reward_before_the_first_rollout(run_script,
     logged = scalars(run_dir)
     assert len(logged["reward/labels"]) == 6  # every rollout is an RL rollout: no random-policy phase
     assert logged["reward/labels"][0] >= 6 and logged["reward/labels"][-1] == 12
-    preferences = torch.load(next(run_dir.glob("*.cleanrl_model")), weights_only=False)["preferences"]
+    preferences = stored_preferences(run_dir)
     dataset_obs = torch.tensor(np.load(path)["observations"])
-    in_dataset = [(dataset_obs == seg[0]).all(1).any().item() for seg in preferences["obs"].flatten(0, 1)]
+    in_dataset = [(dataset_obs == seg[0]).all(1).any().item() for seg in preferences.obs.flatten(0, 1)]
     assert all(in_dataset[:12]) and not any(in_dataset[12:])  # the first 6 pairs were cut from the dataset, no more
-    assert preferences["anchor_returns"].isnan().all()  # no anchors unless asked for
+    assert preferences.anchor_returns.isnan().all()  # no anchors unless asked for
 
 
 @pytest.mark.parametrize(
@@ -323,9 +334,9 @@ def test_dataset_flags_without_a_dataset_give_one_line_error(run_script, flags, 
 def test_offline_pairs_with_anchors_carry_the_anchors_known_returns(run_script, tmp_path):
     path = make_dataset(run_script, tmp_path)  # 3 episodes: 1000, 1000 and 48 steps
     run_script("prefppo_continuous.py", *TINY, "--num-labels", "12", "--initial-label-fraction", "0.5",
-               "--offline-dataset", path.name, "--anchor-fraction", "0.5", "--save-model")  # fmt: skip
-    preferences = torch.load(next((tmp_path / "runs").glob("*/*.cleanrl_model")), weights_only=False)["preferences"]
-    anchors, true_returns = preferences["anchor_returns"], preferences["true_returns"]
+               "--offline-dataset", path.name, "--anchor-fraction", "0.5", "--exp-name", "anchors")  # fmt: skip
+    preferences = stored_preferences(next((tmp_path / "runs").glob("*anchors*")))
+    anchors, true_returns = preferences.anchor_returns, preferences.true_returns
     offline = len(anchors) - 6  # the 6 online labels come last
     assert offline == 6
     assert torch.equal(anchors[:offline, 1], true_returns[:offline, 1])  # the second segment: an anchor

@@ -101,8 +101,8 @@ def test_schedule_starts_at_a_quarter_and_spends_the_budget():
     assert half - 350 > 1400 - half
 
 
-def test_bootstrap_holds_out_one_over_e():
-    db = PreferenceDB(20000, 2, 1, 1, 3)
+def test_bootstrap_holds_out_one_over_e(tmp_path):
+    db = PreferenceDB(str(tmp_path / "preferences.sqlite"), 2, 1, 1, 3)
     db.add(torch.zeros(20000, 2, 2, 1), torch.zeros(20000, 2, 2, 1), torch.ones(20000), torch.zeros(20000, 2))
     held_out = (db.counts == 0).float().mean(0)
     assert held_out.tolist() == pytest.approx([math.exp(-1)] * 3, abs=0.015)
@@ -126,8 +126,9 @@ def test_pool_segments_never_cross_an_episode_end():
     episode = torch.cat([torch.zeros(1, num_envs), ends.cumsum(0)[:-1]])  # episode index of each step
     obs = torch.stack([torch.arange(num_steps).float().expand(num_envs, -1).T, episode], -1)  # (step, episode)
     pool = SegmentPool(1, length)
-    pool.add(obs, torch.zeros(num_steps, num_envs, 1), torch.zeros(num_steps, num_envs), ends)
-    seg_obs, _, _ = pool.sample_pairs(500)
+    pool.add(obs, torch.zeros(num_steps, num_envs, 1), torch.zeros(num_steps, num_envs), obs, ends)
+    seg_obs, _, _, seg_states = pool.sample_pairs(500)
+    assert torch.equal(seg_states, seg_obs)  # simulator states travel with their steps
     steps, episodes = seg_obs[..., 0], seg_obs[..., 1]
     assert (episodes == episodes[..., :1]).all()  # one episode per segment
     assert (steps[..., 1:] - steps[..., :-1] == 1).all()  # consecutive steps
@@ -163,6 +164,25 @@ def test_training_env_never_terminates_and_reports_the_standard_return():
     assert fixed_info["standard_return"] == pytest.approx(standard_return, rel=1e-9)
     assert fixed_info["training_return"] == pytest.approx(fixed_return, rel=1e-9)
     assert fixed_return < -500  # lying on the ground for most of the episode costs 1 per step, less what it crawls
+
+
+def test_fall_reset_restarts_a_fallen_hopper_without_a_done_and_penalises_the_fall():
+    actions = np.random.default_rng(0).uniform(-1, 1, (1000, 3))
+    env = FixedHorizon(make_mujoco("Hopper-v5", fixed_horizon=True), fixed_horizon=True, fall_reset=True)
+    env.reset(seed=3)
+    falls = 0
+    for t, action in enumerate(actions):
+        obs, reward, terminated, truncated, info = env.step(action)
+        fell = not env.unwrapped.is_healthy or reward < -900
+        if reward < -900:  # the fall: a whole episode's healthy bonus lost (999 x 1, less its own -1), then a reset
+            falls += 1
+            assert reward == pytest.approx(info["reward_forward"] - 1000)
+            assert obs[0] == pytest.approx(1.25, abs=0.01)  # standing again: the initial torso height
+        assert not fell or reward < -900  # never lying on the ground
+        assert not terminated
+        assert truncated == (t == 999)  # the fixed horizon counts on across resets
+    assert falls > 10  # a random Hopper falls every few dozen steps
+    assert info["standard_length"] < 200  # and the standard return is still the first life's
 
 
 @pytest.mark.parametrize(
