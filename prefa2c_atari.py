@@ -1,10 +1,13 @@
 # A2C on Atari with a reward learned from preferences: Christiano et al., "Deep reinforcement learning from human
 # preferences", NeurIPS 2017 (arXiv:1706.03741), App. A.2. The policy is CleanRL's ppo_atari.py Agent (the Nature
 # CNN), trained by synchronous A2C with OpenAI baselines' settings, as in the paper. Mirrors prefppo_continuous.py.
+import contextlib
 import math
 import os
 import random
+import sqlite3
 import time
+import zlib
 from dataclasses import dataclass
 from functools import partial
 from typing import Literal
@@ -40,7 +43,11 @@ class Args:
     capture_video: bool = False
     """whether to capture videos of the agent's performance (check out `videos` folder)"""
     save_model: bool = False
-    """whether to save the policy, the reward ensemble and the preference database into `runs/{run_name}`"""
+    """whether to save the policy and the reward ensemble into `runs/{run_name}` (the preference database is there)"""
+    resume: str | None = None
+    """continue a stopped or killed run from its folder `runs/<run_name>`, with that run's arguments"""
+    checkpoint_interval: float = 60.0
+    """seconds between two checkpoints for `--resume` during RL (an A2C iteration takes milliseconds)"""
 
     # Algorithm specific arguments (App. A.2)
     env_id: str = "PongNoFrameskip-v4"
@@ -98,7 +105,8 @@ class Args:
     label_schedule_horizon: float = 5e6
     """T0 of the label rate, proportional to T0 / (T + T0) at RL step T (App. A.2: 5e6)"""
     label_buffer_size: int = 3000
-    """labels kept, the latest (App. A.2: 3,000); each holds 2 x 28 uint8 frames of 84x84, 395 KB: 1.1 GiB for 3,000"""
+    """labels trained on, the latest (App. A.2: 3,000; the database on disk keeps all); each holds 2 x 28 uint8
+    frames of 84x84 in memory, 395 KB: 1.1 GiB for 3,000 (on disk, compressed: 4-21 KB by game)"""
     pretrain_epochs: int = 200
     """epochs over the initial labels before RL starts"""
     reward_pairs_per_step: float = 0.1
@@ -112,9 +120,17 @@ class Args:
     reward_norm_segments: int = 64
     """pool segments on which the learned reward is renormalised after every training round"""
     pool_size: int = 25000
-    """steps kept to cut queries from, as a uint8 84x84 frame + 6 bytes: pool-size x 7,062 bytes, 168 MiB for 25,000"""
+    """steps kept to cut queries from, as a uint8 84x84 frame + 7 bytes: pool-size x 7,063 bytes, 168 MiB for 25,000"""
     episode_end_penalty: float = 10000.0
     """points the oracle takes off a clip in which the game ends, in all games but Pong (App. A); > any clip's score"""
+    teacher: Literal["oracle", "human"] = "oracle"
+    """`oracle`: the synthetic teacher prefers the higher game score; `human`: you, on a web page (see README)"""
+    label_host: str = "127.0.0.1"
+    """`--teacher human`: the address the labeling page listens on (the default is reachable from this machine only)"""
+    label_port: int = 8765
+    """`--teacher human`: the labeling page's port (0 picks a free one)"""
+    preferences: str | None = None
+    """start with the labels of an earlier run's preference database, `runs/<run_name>/preferences.sqlite`"""
 
     # to be filled in runtime
     batch_size: int = 0
@@ -138,7 +154,7 @@ SCORE_ROWS = {
     "qbert": (0, 6),
     "space_invaders": (0, 8),
 }
-FRAME_SIZE, FRAME_STACK = 84, 4
+FRAME_SIZE, FRAME_STACK, FRAME_SKIP = 84, 4, 4
 
 
 def fail(message: str):
@@ -169,6 +185,8 @@ def check_args(args: Args) -> None:
     if args.num_iterations < 1:
         fail(f"--total-timesteps {args.total_timesteps} is less than one rollout ({args.batch_size} steps)")
     if args.reward_source == "env":
+        if args.teacher == "human" or args.preferences:
+            fail("--teacher human and --preferences need --reward-source pref")
         return
     if args.num_labels < 1:
         fail(f"--num-labels must be at least 1, got {args.num_labels}")
@@ -227,13 +245,22 @@ def make_env(env_id, idx, capture_video, run_name, hide_episode_ends):
             env = gym.make(env_id, frameskip=1)
         env = gym.wrappers.RecordEpisodeStatistics(env)  # the true game score, before anything clips or hides it
         # Mnih et al. (2015): 1-30 no-ops, max over the last 2 of 4 skipped frames, 84x84 gray; no life-loss ends
-        env = gym.wrappers.AtariPreprocessing(env, noop_max=30, frame_skip=4, screen_size=FRAME_SIZE)
+        env = gym.wrappers.AtariPreprocessing(env, noop_max=30, frame_skip=FRAME_SKIP, screen_size=FRAME_SIZE)
         blank = partial(blank_score, rows=SCORE_ROWS[gym.spec(env_id).kwargs["game"]])
         env = gym.wrappers.TransformObservation(env, blank, env.observation_space)
         env = gym.wrappers.FrameStackObservation(env, FRAME_STACK)
         return ContinuousEpisode(env) if hide_episode_ends else env
 
     return thunk
+
+
+def segment_clip(frames: np.ndarray, scale: int = 4):
+    """For the human teacher, in its render thread: a segment's clip from the frames the pool stores, so that the
+    learner never renders. The newest frame of each step's stack (L + 3 frames -> L), grey and score-blanked as the
+    reward model sees it, upscaled by nearest neighbour (84 -> 336 pixels), at the game's real speed: 60 Hz over the
+    4 skipped frames, 15 fps (App. A.2: 25 steps, 1.7 s)."""
+    steps = frames[FRAME_STACK - 1 :].repeat(scale, -2).repeat(scale, -1)
+    return np.repeat(steps[..., None], 3, -1), 60 / FRAME_SKIP
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -321,38 +348,113 @@ def adapt_l2(l2_coef, train_loss, val_loss, factor=1.1):
     return torch.where(ratio > 1.5, l2_coef * factor, torch.where(ratio < 1.1, l2_coef / factor, l2_coef))
 
 
-class PreferenceDB:
-    """The labelled pairs D, a ring buffer of the latest `capacity` (App. A.2: the last 3,000, so that new labels
-    weigh enough): both segments' uint8 frames, the label mu = P(first preferred), the true returns (diagnostics
-    only), and per member a Poisson(1) bootstrap count: a count of 0, chance 1/e, puts the pair in that member's
-    held-out validation set (Sec. 2.2.3: bootstrap resamples, 1/e held out)."""
+# blobs: true returns float32 (2,); obs: the segments' uint8 frames (2, L + 3, 84, 84), zlib-compressed (395 KB ->
+# 4-21 KB by game, measured on random play); actions uint8 (2, L)
+LABEL_COLUMNS = "time, teacher, mu, true_returns, obs, actions"
 
-    def __init__(self, capacity, segment_length, ensemble_size):
-        self.size, self.num_added = 0, 0
-        frames = (capacity, 2, segment_length + FRAME_STACK - 1, FRAME_SIZE, FRAME_SIZE)
-        self.frames = torch.empty(frames, dtype=torch.uint8)  # unwritten pages take no memory; only [:size] is read
+
+class PreferenceDB:
+    """The labelled pairs D: both segments' uint8 frames, the label mu = P(first preferred), the true returns
+    (diagnostics only), and per member a Poisson(1) bootstrap count: a count of 0, chance 1/e, puts the pair in that
+    member's held-out validation set (Sec. 2.2.3: bootstrap resamples, 1/e held out).
+    Every label lives first in an SQLite file, committed before it counts, so that no label is lost when a run is
+    killed; `sync` then loads the rows it has not seen into a ring buffer of the latest `capacity` (App. A.2: the
+    last 3,000, so that new labels weigh enough). The human teacher's web page writes rows from its own thread."""
+
+    def __init__(self, path, capacity, segment_length, game, ensemble_size):
+        self.path = path
+        self.shape = dict(game=game, segment_length=segment_length, frame_size=FRAME_SIZE, frame_stack=FRAME_STACK)
+        self.size, self.num_added, self.last_row = 0, 0, 0  # num_added: every label on disk, kept or not
+        self.frames_shape = (2, segment_length + FRAME_STACK - 1, FRAME_SIZE, FRAME_SIZE)
+        self.frames = torch.empty(capacity, *self.frames_shape, dtype=torch.uint8)  # unwritten pages take no memory
         self.mu = torch.zeros(capacity)
         self.true_returns = torch.zeros(capacity, 2)
         self.counts = torch.zeros(capacity, ensemble_size)
+        with self.connect() as con:
+            con.execute("CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value)")
+            con.execute("CREATE TABLE IF NOT EXISTS labels (id INTEGER PRIMARY KEY, time REAL, teacher TEXT, "
+                        "mu REAL, true_returns BLOB, obs BLOB, actions BLOB)")  # fmt: skip
+            con.executemany("INSERT OR IGNORE INTO meta VALUES (?, ?)", self.shape.items())
+        self.check(path)
 
     def __len__(self):
         return self.size
 
-    def add(self, frames, mu, true_returns):
-        capacity, num_new = len(self.mu), len(mu)
-        frames, mu, true_returns = frames[-capacity:], mu[-capacity:], true_returns[-capacity:]  # the newest fit
-        new = (self.num_added + num_new - len(mu) + torch.arange(len(mu))) % capacity  # overwrites the oldest
-        self.frames[new], self.mu[new], self.true_returns[new] = frames, mu, true_returns
-        self.counts[new] = torch.poisson(torch.ones(len(mu), self.counts.shape[1]))
+    @contextlib.contextmanager
+    def connect(self, path=None):
+        """A connection that commits at the end of the `with` block (or rolls back on an error), then closes."""
+        con = sqlite3.connect(f"file:{path}?mode=ro" if path else self.path, uri=bool(path), timeout=60)
+        try:
+            with con:
+                yield con
+        finally:
+            con.close()
+
+    def check(self, path):
+        """Raises ValueError, with what to do, unless `path` is a preference database of segments of this shape."""
+        try:
+            with self.connect(path) as con:
+                shape = dict(con.execute("SELECT key, value FROM meta").fetchall())
+                con.execute(f"SELECT id, {LABEL_COLUMNS} FROM labels LIMIT 1").fetchall()
+        except sqlite3.Error as e:
+            raise ValueError(f"{path} is not a preference database written by this script ({e})") from e
+        if shape != self.shape:
+            raise ValueError(f"{path} holds segments of {shape}, this run needs {self.shape}")
+
+    def persist(self, frames, actions, mu, true_returns, teacher):
+        """Commits labelled pairs to disk; safe to call from any thread."""
+        rows = [(time.time(), teacher, float(m), np.asarray(r, np.float32).tobytes(),
+                 zlib.compress(np.asarray(f, np.uint8).tobytes()), np.asarray(a, np.uint8).tobytes())
+                for f, a, m, r in zip(frames, actions, mu, true_returns, strict=True)]  # fmt: skip
+        with self.connect() as con:
+            con.executemany(f"INSERT INTO labels ({LABEL_COLUMNS}) VALUES (?, ?, ?, ?, ?, ?)", rows)
+
+    def copy_from(self, path):
+        """Adds every label of another run's database (`--preferences`), and loads them."""
+        self.check(path)
+        with self.connect() as con:
+            con.execute("ATTACH DATABASE ? AS earlier", (f"file:{path}?mode=ro",))
+            con.execute(f"INSERT INTO labels ({LABEL_COLUMNS}) SELECT {LABEL_COLUMNS} FROM earlier.labels ORDER BY id")
+        try:
+            self.sync()
+        except ValueError as e:
+            raise ValueError(f"{path} holds damaged labels: {e}") from e
+
+    def sync(self):
+        """Loads the rows committed since the last call, the newest `capacity` of them; returns how many. Raises
+        ValueError for a row that does not hold a pair of this shape."""
+        with self.connect() as con:
+            (last,) = con.execute("SELECT MAX(id) FROM labels").fetchone()
+            if last is None or last == self.last_row:
+                return 0
+            new = (self.last_row, last)  # rows committed after `last` wait for the next call
+            (num_new,) = con.execute("SELECT COUNT(*) FROM labels WHERE id > ? AND id <= ?", new).fetchone()
+            rows = con.execute("SELECT id, mu, true_returns, obs FROM labels WHERE id > ? AND id <= ? "
+                               "ORDER BY id DESC LIMIT ?", (*new, len(self.mu))).fetchall()[::-1]  # fmt: skip
+        capacity, kept = len(self.mu), len(rows)
+        new = (self.num_added + num_new - kept + torch.arange(kept)) % capacity  # overwrites the oldest
+        for slot, (row_id, mu, true_returns, obs) in zip(new.tolist(), rows, strict=True):
+            try:  # one row at a time, straight into the ring: 3,000 labels are 1.1 GiB
+                self.frames.numpy()[slot] = np.frombuffer(zlib.decompress(obs), np.uint8).reshape(self.frames_shape)
+                self.true_returns.numpy()[slot] = np.frombuffer(true_returns, np.float32).reshape(2)
+                self.mu[slot] = float(mu)
+            except (zlib.error, ValueError, TypeError) as e:
+                raise ValueError(f"label {row_id} of {self.path} is not a pair of {self.shape} ({e})") from e
+        self.counts[new] = torch.poisson(torch.ones(kept, self.counts.shape[1]))
         self.num_added += num_new
         self.size = min(self.size + num_new, capacity)
         starved = self.counts[: self.size].sum(0) == 0  # every member needs at least one training pair
         self.counts[new[-1], starved] = 1
+        self.last_row = last
+        return num_new
 
-    def state_dict(self):
-        order = (self.num_added + torch.arange(self.size)) % max(self.size, 1)  # oldest first
-        return {"frames": self.frames[order], "mu": self.mu[order], "true_returns": self.true_returns[order],
-                "counts": self.counts[order], "num_added": self.num_added}  # fmt: skip
+    def add(self, frames, actions, mu, true_returns, teacher="oracle"):
+        self.persist(frames.numpy(), actions.numpy(), mu.numpy(), true_returns.numpy(), teacher)
+        self.sync()
+
+    def oldest_first(self):
+        """Ring positions of the kept labels, oldest first: the database's last len(self) rows, in order."""
+        return (self.num_added + torch.arange(self.size)) % max(self.size, 1)
 
 
 def train_reward_ensemble(reward_ensemble, optimizer, db, l2_coef, num_updates, batch_size, label_noise, device):
@@ -395,12 +497,13 @@ class SegmentPool:
     never spans an episode end. Each step keeps only the newest frame of its stack and how far back (0-3 steps) the
     stack reaches inside its episode: FrameStackObservation pads an episode's first stacks with its first frame."""
 
-    BYTES_PER_STEP = FRAME_SIZE * FRAME_SIZE + 1 + 4 + 1  # frame, stack depth, true reward, episode end
+    BYTES_PER_STEP = FRAME_SIZE * FRAME_SIZE + 1 + 1 + 4 + 1  # frame, stack depth, action, true reward, episode end
 
     def __init__(self, pool_size: int, num_envs: int, segment_length: int):
         self.capacity, self.segment_length = pool_size // num_envs, segment_length  # steps per env
         self.frames = torch.empty(self.capacity, num_envs, FRAME_SIZE, FRAME_SIZE, dtype=torch.uint8)  # lazily
         self.depth = torch.zeros(self.capacity, num_envs, dtype=torch.uint8)
+        self.actions = torch.zeros(self.capacity, num_envs, dtype=torch.uint8)  # ALE has 18 actions at most
         self.true_rewards = torch.zeros(self.capacity, num_envs)
         self.episode_ends = torch.zeros(self.capacity, num_envs, dtype=torch.bool)
         self.steps = 0  # added per env, ever
@@ -408,21 +511,25 @@ class SegmentPool:
 
     @property
     def nbytes(self):
-        return sum(t.nbytes for t in (self.frames, self.depth, self.true_rewards, self.episode_ends))
+        return sum(t.nbytes for t in (self.frames, self.depth, self.actions, self.true_rewards, self.episode_ends))
 
-    def add(self, obs, true_rewards, episode_ends):
-        """One rollout: uint8 stacks (T, E, 4, 84, 84), true rewards (T, E) and episode ends (T, E)."""
+    def add(self, obs, actions, true_rewards, episode_ends):
+        """One rollout: uint8 stacks (T, E, 4, 84, 84), actions, true rewards and episode ends (T, E)."""
         for t in range(len(obs)):
             pos = self.steps % self.capacity
             self.frames[pos], self.true_rewards[pos] = obs[t, :, -1].cpu(), true_rewards[t].cpu()
+            self.actions[pos] = actions[t].cpu()
             self.depth[pos], self.episode_ends[pos] = self.next_depth, episode_ends[t].cpu().bool()
             self.next_depth = torch.where(self.episode_ends[pos], 0, (self.next_depth + 1).clamp_max(FRAME_STACK - 1))
             self.steps += 1
 
-    def sample_pairs(self, num_pairs: int):
-        """Uniform over valid segment starts: (num_pairs, 2, 2) of (step, env), step counted since the first add."""
+    def valid_starts(self):
+        """Every (step, env) a segment can start at, (m, 2), step counted since the first add; maybe none, as in the
+        first rollouts of a resumed run, whose pool starts empty."""
         oldest, L = max(0, self.steps - self.capacity), self.segment_length
         ring = torch.arange(oldest, self.steps) % self.capacity  # oldest first
+        if len(ring) < L:
+            return torch.zeros(0, 2, dtype=torch.long)
         ends = self.episode_ends[ring].int()
         ends_before = torch.cat([torch.zeros_like(ends[:1]), ends.cumsum(0)])  # (n+1, E)
         # start t is valid when no episode ends on steps t .. t+L-2 (it may end on the segment's last step) and
@@ -431,16 +538,22 @@ class SegmentPool:
         history = torch.arange(len(ring) - L + 1).unsqueeze(1) >= self.depth[ring[: len(ring) - L + 1]]
         starts = ((ends_inside == 0) & history).nonzero()  # (m, 2): step, env
         starts[:, 0] += oldest
+        return starts
+
+    def sample_pairs(self, num_pairs: int):
+        """Uniform over valid segment starts: (num_pairs, 2, 2) of (step, env)."""
+        starts = self.valid_starts()
         return starts[torch.randint(len(starts), (2 * num_pairs,))].view(num_pairs, 2, 2)
 
     def segments(self, starts):
-        """The segments at `starts` (..., 2): uint8 frames (..., L + 3, 84, 84), true rewards and ends (..., L)."""
+        """The segments at `starts` (..., 2): uint8 frames (..., L + 3, 84, 84), actions, true rewards and episode
+        ends (..., L)."""
         step, env = starts[..., :1], starts[..., 1:]
         depth = self.depth[step % self.capacity, env].long()
         lags = torch.arange(FRAME_STACK - 1, 0, -1)  # the first stack's older frames, clamped at the episode start
         frame_steps = torch.cat([step - torch.minimum(lags, depth), step + torch.arange(self.segment_length)], -1)
         steps = frame_steps[..., FRAME_STACK - 1 :] % self.capacity
-        return (self.frames[frame_steps % self.capacity, env], self.true_rewards[steps, env],
+        return (self.frames[frame_steps % self.capacity, env], self.actions[steps, env], self.true_rewards[steps, env],
                 self.episode_ends[steps, env])  # fmt: skip
 
 
@@ -521,11 +634,37 @@ class Agent(nn.Module):
         return action, probs.log_prob(action), probs.entropy(), self.critic(hidden)
 
 
+def save_checkpoint(path: str, **state):
+    """Written beside the old one, then renamed over it: a run killed while saving keeps its last checkpoint."""
+    torch.save(state, f"{path}.tmp")
+    os.replace(f"{path}.tmp", path)
+
+
+def load_checkpoint(run_dir: str) -> dict:
+    """The checkpoint of `run_dir`, its arguments as Args with `resume` set."""
+    path = os.path.join(run_dir, "checkpoint.pt")
+    if not os.path.exists(path):
+        fail(f"no checkpoint at {path}: --resume takes the folder of a run of this script, runs/<run_name>")
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+        checkpoint["args"] = Args(**(checkpoint["args"] | {"resume": run_dir}))  # fails for another script's run
+    except Exception as e:
+        fail(f"{path} cannot be read ({e}); the run's labels are safe in its preferences.sqlite, see --preferences")
+    return checkpoint
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
+    if args.resume:
+        if args.preferences:
+            fail("--resume continues a run with its own labels; --preferences starts a new one: give one of them")
+        checkpoint = load_checkpoint(args.resume)
+        args = checkpoint["args"]
     check_args(args)
     preferences = args.reward_source == "pref"
     run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = args.resume.rstrip("/") if args.resume else f"runs/{run_name}"
+    run_name = os.path.basename(run_dir)
     if args.track:
         import wandb
 
@@ -533,7 +672,7 @@ if __name__ == "__main__":
             project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
             config=vars(args), name=run_name, monitor_gym=True, save_code=True,
         )  # fmt: skip
-    writer = SummaryWriter(f"runs/{run_name}")
+    writer = SummaryWriter(run_dir)
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in vars(args).items()),
@@ -545,6 +684,35 @@ if __name__ == "__main__":
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    # the preference database and the labeling page first: a bad --preferences or --label-port fails before ALE starts
+    if preferences:
+        try:
+            game = gym.spec(args.env_id).kwargs["game"]
+            db_path = f"{run_dir}/preferences.sqlite"
+            db = PreferenceDB(db_path, args.label_buffer_size, args.segment_length, game, args.ensemble_size)
+            if args.preferences and not args.resume:  # a resumed run has them in its own database already
+                db.copy_from(args.preferences)
+            db.sync()
+        except ValueError as e:
+            fail(str(e))
+        if args.teacher == "human":
+            try:
+                import labeling  # optional machinery, not the algorithm
+
+                teacher = labeling.HumanTeacher(
+                    lambda: segment_clip,
+                    lambda pair, mu: db.persist([pair[0]], [pair[1]], [mu], [pair[2]], "human"),
+                    args.label_host, args.label_port,
+                )  # fmt: skip
+            except ImportError as e:
+                fail(f"--teacher human needs the labeling page's packages, see requirements.txt ({e})")
+            except OSError as e:
+                fail(
+                    f"the labeling page cannot listen on {args.label_host}:{args.label_port} ({e}); try --label-port 0"
+                )
+            port = teacher.url.rsplit(":", 1)[1]
+            print(f"label at {teacher.url}  (ssh -L {port}:127.0.0.1:{port} host, from a laptop)", flush=True)
 
     # env setup: one endless episode per env for preference learning (App. A), the standard env for the baseline.
     # SAME_STEP autoreset keeps every stored step a real transition (gymnasium 1.x defaults to NEXT_STEP).
@@ -561,7 +729,6 @@ if __name__ == "__main__":
         reward_optimizer = optim.Adam(reward_ensemble.parameters(), lr=args.reward_learning_rate)
         l2_coef = torch.full((args.ensemble_size,), args.reward_l2, device=device)
         train_loss = val_loss = val_accuracy = torch.full((args.ensemble_size,), math.nan)
-        db = PreferenceDB(args.label_buffer_size, args.segment_length, args.ensemble_size)
         pool = SegmentPool(args.pool_size, args.num_envs, args.segment_length)
         end_penalty = oracle_end_penalty(args.env_id, args.episode_end_penalty)
         reward_credit = 0.0  # labelled pairs the reward model may train on, accrued at reward_pairs_per_step
@@ -577,17 +744,49 @@ if __name__ == "__main__":
     learned_return = np.zeros(args.num_envs)
 
     # TRY NOT TO MODIFY: start the game
-    global_step = 0
-    start_time = time.time()
-    next_obs, _ = envs.reset(seed=args.seed)
+    global_step, start_iteration, seed = 0, 0, args.seed
+    if args.resume:
+        start_iteration, global_step = checkpoint["iteration"], checkpoint["global_step"]
+        agent.load_state_dict(checkpoint["agent"]), optimizer.load_state_dict(checkpoint["optimizer"])
+        if preferences:
+            reward_ensemble.load_state_dict(checkpoint["reward_ensemble"]), l2_coef.copy_(checkpoint["l2_coef"])
+            reward_optimizer.load_state_dict(checkpoint["reward_optimizer"])
+            reward_credit = checkpoint["reward_credit"]
+            train_loss, val_loss, val_accuracy = checkpoint["reward_stats"]
+        # new random numbers, or a run resumed before RL would replay its random-policy phase exactly and ask the
+        # rater the pairs answered already; the same point with the same labels gives the same ones
+        seed += start_iteration + (db.num_added if preferences else 0)
+        random.seed(seed), np.random.seed(seed), torch.manual_seed(seed)
+        labels = f" with {db.num_added} labels" if preferences else ""
+        replay = ", the random-policy phase again (nothing learnt yet)" if start_iteration == 0 and preferences else ""
+        print(f"resumed {run_dir} at global_step={global_step}{labels}{replay}")
+    start_time, start_step, checkpoint_time = time.time(), global_step, time.time()
+    next_obs, _ = envs.reset(seed=seed)
     next_obs = torch.tensor(next_obs, device=device)
-    envs.action_space.seed(args.seed)
+    envs.action_space.seed(seed)
     next_done = torch.zeros(args.num_envs).to(device)
     rl_total_steps = (args.num_iterations - args.num_random_iterations) * args.batch_size
 
-    for iteration in range(1, args.num_iterations + 1):
+    for iteration in range(start_iteration + 1, args.num_iterations + 1):
         rl_iteration = iteration - args.num_random_iterations  # <= 0 while the initial policy collects labels
         log_now = iteration % args.log_interval == 0 or iteration == args.num_iterations
+        # what `--resume` needs, as it was after the previous iteration; the labels are on disk already. Before RL
+        # nothing is learnt: a run stopped then runs its random-policy phase again, labels kept, which refills the
+        # segment pool (not saved: 168 MiB by default). Then after the reward pre-training, and every
+        # --checkpoint-interval seconds: A2C iterations take milliseconds.
+        if (
+            iteration == 1
+            or rl_iteration == 1
+            or (rl_iteration > 1 and time.time() - checkpoint_time >= args.checkpoint_interval)
+        ):
+            save_checkpoint(
+                f"{run_dir}/checkpoint.pt", args=vars(args), iteration=iteration - 1, global_step=global_step,
+                agent=agent.state_dict(), optimizer=optimizer.state_dict(), **(dict(
+                    reward_ensemble=reward_ensemble.state_dict(), reward_optimizer=reward_optimizer.state_dict(),
+                    l2_coef=l2_coef, reward_credit=reward_credit, reward_stats=(train_loss, val_loss, val_accuracy),
+                ) if preferences else {}),
+            )  # fmt: skip
+            checkpoint_time = time.time()
         if args.anneal_lr and rl_iteration > 0:
             frac = 1.0 - (rl_iteration - 1.0) * args.batch_size / max(args.anneal_lr_timesteps, rl_total_steps)
             optimizer.param_groups[0]["lr"] = frac * args.learning_rate
@@ -618,23 +817,44 @@ if __name__ == "__main__":
 
         # PREFERENCES: ask the teacher for the labels the schedule wants now, refit the reward, relabel the rollout
         if preferences:
-            pool.add(obs, true_rewards, episode_ends)
-            if rl_iteration >= 0:
+            pool.add(obs, actions, true_rewards, episode_ends)
+            # a resumed run's pool starts empty: it asks and refits once the pool holds a whole segment again
+            pool_ready = rl_iteration >= 0 and len(pool.valid_starts()) > 0
+            last_print, labels_before = 0.0, db.num_added
+            while pool_ready:
                 wanted = labels_wanted(
                     rl_iteration * args.batch_size, rl_total_steps, args.num_labels, args.initial_labels,
                     args.label_schedule_horizon,
                 )  # fmt: skip
+                db.sync()  # the human's answers since the last rollout, from disk
                 num_new = wanted - db.num_added
+                if args.teacher == "human":  # a few queries waiting at most: the rater gets fresh ones, not a backlog
+                    num_new = min(num_new, teacher.max_waiting) - teacher.waiting()
                 if num_new > 0:
                     candidates = pool.sample_pairs(num_new * args.candidate_multiplier)
                     picked = pick_queries(
                         reward_ensemble, pool, candidates, num_new, args.query_selection, args.reward_batch_size,
                         device,
                     )  # fmt: skip
-                    seg_frames, seg_rewards, seg_ends = pool.segments(candidates[picked])
+                    seg_frames, seg_actions, seg_rewards, seg_ends = pool.segments(candidates[picked])
                     true_segment_returns = oracle_returns(seg_rewards, seg_ends, end_penalty)
-                    labels = oracle_label(true_segment_returns)
-                    db.add(seg_frames, labels, true_segment_returns)
+                    if args.teacher == "human":  # asynchronous (Sec. 2.1): RL goes on while the rater labels
+                        pairs = zip(seg_frames.numpy(), seg_actions.numpy(), true_segment_returns.numpy(), strict=True)
+                        for pair in pairs:
+                            teacher.ask(pair, pair[0])  # the clips are drawn from the pair's frames
+                    else:
+                        labels = oracle_label(true_segment_returns)
+                        db.add(seg_frames, seg_actions, labels, true_segment_returns)
+                if args.teacher != "human" or rl_iteration > 0 or db.num_added >= wanted:
+                    break
+                # the initial labels are the reward model's first training set: RL waits for them (App. A.2)
+                teacher.status.update(labels=db.num_added, wanted=wanted, message="RL waits for the initial labels.")
+                if time.time() - last_print > 30:
+                    print(f"waiting for the initial labels before RL starts: {db.num_added}/{wanted}, at {teacher.url}")
+                    last_print = time.time()
+                time.sleep(0.5)
+            if pool_ready:
+                if db.num_added != labels_before or rl_iteration == 0:
                     writer.add_scalar("reward/labels", db.num_added, global_step)
                 # pre-training before RL: epochs over the initial labels; later one epoch whenever enough accrued
                 num_updates = math.ceil(len(db) / args.reward_batch_size)
@@ -658,9 +878,17 @@ if __name__ == "__main__":
                     writer.add_scalar("reward/val_loss", val_loss.mean().item(), global_step)
                     writer.add_scalar("reward/val_accuracy", val_accuracy.mean().item(), global_step)
                     writer.add_scalar("reward/l2_coef", l2_coef.mean().item(), global_step)
+                if args.teacher == "human":
+                    accuracy = val_accuracy.mean().item()
+                    teacher.status.update(
+                        labels=db.num_added,
+                        wanted=wanted,
+                        val_accuracy=accuracy if math.isfinite(accuracy) else None,
+                        message="RL is running; labels are welcome at any time.",
+                    )  # NaN, which JSON lacks, until the first training round
             if rl_iteration <= 0:  # the initial policy only collects experience for the first labels
                 if log_now or rl_iteration == 0:
-                    sps = int(global_step / (time.time() - start_time))
+                    sps = int((global_step - start_step) / (time.time() - start_time))
                     print(f"global_step={global_step}, random-policy phase, labels={db.num_added}, SPS={sps}")
                 continue
             reward_ensemble.eval()
@@ -727,18 +955,22 @@ if __name__ == "__main__":
         writer.add_scalar("losses/policy_loss", pg_loss.item(), global_step)
         writer.add_scalar("losses/entropy", entropy_loss.item(), global_step)
         writer.add_scalar("losses/explained_variance", explained_var, global_step)
-        sps = int(global_step / (time.time() - start_time))
+        sps = int((global_step - start_step) / (time.time() - start_time))
         labels = f", labels={db.num_added}, reward_val_accuracy={val_accuracy.mean().item():.3f}" if preferences else ""
         print(f"global_step={global_step}, SPS={sps}{labels}")
         writer.add_scalar("charts/SPS", sps, global_step)
 
     if args.save_model:
-        model_path = f"runs/{run_name}/{args.exp_name}.cleanrl_model"
+        model_path = f"{run_dir}/{args.exp_name}.cleanrl_model"
         checkpoint = {"args": vars(args), "agent": agent.state_dict()}
-        if preferences:
-            checkpoint.update(reward_ensemble=reward_ensemble.state_dict(), preferences=db.state_dict())
+        if preferences:  # the preference database is already on disk, next to it; counts: its last len(db) rows'
+            checkpoint.update(
+                reward_ensemble=reward_ensemble.state_dict(), bootstrap_counts=db.counts[db.oldest_first()]
+            )
         torch.save(checkpoint, model_path)
         print(f"model saved to {model_path}")
 
+    if preferences and args.teacher == "human":
+        teacher.close()
     envs.close()
     writer.close()

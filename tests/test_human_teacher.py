@@ -30,17 +30,18 @@ OBS_DIM, ACT_DIM, SEGMENT = 17, 6, 30
 
 
 class Run:
-    """A script running in the background; its output is collected by a thread so that it never blocks."""
+    """A script running in the background; its output is collected by a thread so that it never blocks. With
+    `page`, it has a labeling page, whose address it waits for."""
 
-    def __init__(self, cwd: Path, *args: str):
+    def __init__(self, cwd: Path, *args: str, script: str = "prefppo_continuous.py", page: bool = True):
         env = dict(os.environ, OMP_NUM_THREADS="1", MUJOCO_GL="egl", PYTHONUNBUFFERED="1")
         self.proc = subprocess.Popen(
-            [sys.executable, str(REPO / "prefppo_continuous.py"), "--no-cuda", *args], cwd=cwd, env=env,
+            [sys.executable, str(REPO / script), "--no-cuda", *args], cwd=cwd, env=env,
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         )  # fmt: skip
         self.lines: list[str] = []
         threading.Thread(target=lambda: self.lines.extend(self.proc.stdout), daemon=True).start()
-        self.url = re.search(r"label at (http://\S+)", self.wait_for("label at ")).group(1)
+        self.url = re.search(r"label at (http://\S+)", self.wait_for("label at ")).group(1) if page else None
 
     @property
     def output(self) -> str:

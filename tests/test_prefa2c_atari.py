@@ -2,6 +2,7 @@
 the oracle, smoke runs of both reward sources and the one-line errors."""
 
 import os
+import sqlite3
 import subprocess
 import sys
 
@@ -46,15 +47,15 @@ def vector_env(env_id, num_envs, hide_episode_ends, seed=0):
 
 
 def play(envs, obs, num_steps):
-    """Random play as the script's rollout loop sees it: stacks before each step, rewards, dones, game ends."""
-    stacks, rewards, dones, ends, lives = [], [], [], [], []
+    """Random play as the script's rollout loop sees it: stacks before each step, actions, rewards, dones, game ends."""
+    stacks, actions, rewards, dones, ends, lives = [], [], [], [], [], []
     for _ in range(num_steps):
-        stacks.append(obs)
-        obs, reward, terminated, truncated, infos = envs.step(envs.action_space.sample())
+        stacks.append(obs), actions.append(envs.action_space.sample())
+        obs, reward, terminated, truncated, infos = envs.step(actions[-1])
         final_info = infos.get("final_info", infos)
         rewards.append(reward), dones.append(terminated | truncated), lives.append(infos["lives"])
         ends.append(final_info.get("_episode", np.zeros(envs.num_envs, dtype=bool)))
-    return obs, *(np.array(x) for x in (stacks, rewards, dones, ends, lives))
+    return obs, *(np.array(x) for x in (stacks, actions, rewards, dones, ends, lives))
 
 
 @pytest.mark.parametrize("game", list(SCORE_ROWS))
@@ -94,7 +95,7 @@ def test_score_rows_are_blanked_and_nothing_else(game):
 
 def test_no_life_loss_or_game_over_reaches_the_learner_in_preference_mode():
     envs, obs = vector_env("BreakoutNoFrameskip-v4", 2, hide_episode_ends=True)
-    _, stacks, _, dones, ends, lives = play(envs, obs, 600)
+    _, stacks, _, _, dones, ends, lives = play(envs, obs, 600)
     assert not dones.any()
     assert ends.sum() >= 2  # games did end, and were reset ...
     assert (np.diff(lives, axis=0) < 0).sum() >= 8  # ... after lives were lost
@@ -105,7 +106,7 @@ def test_no_life_loss_or_game_over_reaches_the_learner_in_preference_mode():
 
     # the baseline does see game overs, but still no life loss
     envs, obs = vector_env("BreakoutNoFrameskip-v4", 2, hide_episode_ends=False)
-    _, _, _, dones, ends, lives = play(envs, obs, 600)
+    _, _, _, _, dones, ends, lives = play(envs, obs, 600)
     assert dones.any() and np.array_equal(dones, ends)
     life_lost = np.diff(np.concatenate([np.full((1, 2), 5), lives]), axis=0) < 0
     assert (life_lost & ~dones).sum() >= 4
@@ -150,34 +151,39 @@ def test_pool_rebuilds_the_stacks_never_crosses_a_game_end_and_keeps_its_memory_
     pool = SegmentPool(pool_size, 2, length)
     nbytes = pool.nbytes
     assert nbytes <= pool_size * SegmentPool.BYTES_PER_STEP
-    stacks, ends = [], []
+    assert len(pool.valid_starts()) == 0  # nothing to cut from an empty pool, as after --resume
+    stacks, actions, ends = [], [], []
     for _ in range(120):
-        obs, rollout, rewards, _, rollout_ends, _ = play(envs, obs, 5)
-        pool.add(torch.tensor(rollout), torch.tensor(rewards), torch.tensor(rollout_ends))
-        stacks.append(rollout), ends.append(rollout_ends)
+        obs, rollout, rollout_actions, rewards, _, rollout_ends, _ = play(envs, obs, 5)
+        pool.add(
+            torch.tensor(rollout), torch.tensor(rollout_actions), torch.tensor(rewards), torch.tensor(rollout_ends)
+        )
+        stacks.append(rollout), actions.append(rollout_actions), ends.append(rollout_ends)
         assert pool.nbytes == nbytes
-    stacks, ends = np.concatenate(stacks), np.concatenate(ends)
+        assert (len(pool.valid_starts()) > 0) == (pool.steps >= length)  # a whole segment from 25 steps on
+    stacks, actions, ends = np.concatenate(stacks), np.concatenate(actions), np.concatenate(ends)
     assert ends[-pool.capacity :].sum() >= 1  # the kept steps hold a game end
 
     starts = pool.sample_pairs(300).view(-1, 2)
-    frames, _, seg_ends = pool.segments(starts)
+    frames, seg_actions, _, seg_ends = pool.segments(starts)
     assert (starts[:, 0] >= len(stacks) - pool.capacity).all()
     assert not seg_ends[:, :-1].any()  # a game may end on a segment's last step only
     rebuilt = stack_frames(frames)
-    for (step, env), segment in zip(starts.tolist(), rebuilt, strict=True):
+    for (step, env), segment, segment_actions in zip(starts.tolist(), rebuilt, seg_actions, strict=True):
         assert np.array_equal(segment.numpy(), stacks[step : step + length, env])
+        assert np.array_equal(segment_actions.numpy(), actions[step : step + length, env])
     # segments that start on a new game's first steps, whose stacks repeat that game's first frame, were drawn too
     assert any(ends[step - 3 : step, env].any() for step, env in starts.tolist() if step >= 3)
 
     help_text = subprocess.run([sys.executable, str(REPO / "prefa2c_atari.py"), "--help"], capture_output=True,
                                text=True, env=dict(os.environ, COLUMNS="400"), check=True).stdout  # fmt: skip
-    assert SegmentPool.BYTES_PER_STEP == 7062 and "7,062 bytes" in help_text
+    assert SegmentPool.BYTES_PER_STEP == 7063 and "7,063 bytes" in help_text
     assert round(Args.pool_size * SegmentPool.BYTES_PER_STEP / 2**20) == 168 and "168 MiB" in help_text
     db_bytes = Args.label_buffer_size * 2 * (Args.segment_length + 3) * 84 * 84
     assert round(db_bytes / 2**30, 1) == 1.1 and "1.1 GiB" in help_text
 
 
-def test_schedule_and_the_kept_labels():
+def test_schedule_and_the_kept_labels(tmp_path):
     args = Args()
     assert (args.num_labels, args.initial_labels, args.label_buffer_size, args.label_schedule_horizon) == (
         3300, 500, 3000, 5e6)  # fmt: skip
@@ -190,13 +196,18 @@ def test_schedule_and_the_kept_labels():
     # the rate follows 5e6 / (T + 5e6): by T = 5e6, ln 2 / ln 11 of the later labels are asked
     assert labels_wanted(5_000_000, total, 3300, 500, 5e6) == 500 + int(2800 * np.log(2) / np.log(11))
 
-    db = PreferenceDB(3000, 1, 3)
+    db = PreferenceDB(str(tmp_path / "preferences.sqlite"), 3000, 1, "pong", 3)
     for first in range(0, 3300, 150):
         ids = torch.arange(first, first + 150).float()
-        db.add(torch.zeros(150, 2, 4, 84, 84, dtype=torch.uint8), torch.ones(150), torch.stack([ids, ids], 1))
+        frames = torch.zeros(150, 2, 4, 84, 84, dtype=torch.uint8)
+        db.add(frames, torch.zeros(150, 2, 1, dtype=torch.uint8), torch.ones(150), torch.stack([ids, ids], 1))
     assert len(db) == 3000 and db.num_added == 3300
-    assert db.state_dict()["true_returns"][:, 0].tolist() == list(range(300, 3300))  # the last 3000, oldest first
+    assert db.true_returns[db.oldest_first(), 0].tolist() == list(range(300, 3300))  # the last 3000, oldest first
     assert (db.counts.sum(0) > 0).all()
+    # the database keeps every label; a run resumed on it trains on the latest 3000 again
+    resumed = PreferenceDB(str(tmp_path / "preferences.sqlite"), 3000, 1, "pong", 3)
+    assert resumed.sync() == 3300 and len(resumed) == 3000 and resumed.num_added == 3300
+    assert resumed.true_returns[resumed.oldest_first(), 0].tolist() == list(range(300, 3300))
 
 
 @pytest.mark.parametrize("game, penalised", [("Breakout", True), ("Pong", False)])
@@ -208,11 +219,13 @@ def test_oracle_penalises_game_ends_except_in_pong(game, penalised):
     length = 25
     pool = SegmentPool(2000, 1, length)
     while not pool.episode_ends.any():
-        obs, rollout, rewards, _, rollout_ends, _ = play(envs, obs, 5)
-        pool.add(torch.tensor(rollout), torch.tensor(rewards), torch.tensor(rollout_ends))
+        obs, rollout, rollout_actions, rewards, _, rollout_ends, _ = play(envs, obs, 5)
+        pool.add(
+            torch.tensor(rollout), torch.tensor(rollout_actions), torch.tensor(rewards), torch.tensor(rollout_ends)
+        )
     end = pool.episode_ends[:, 0].nonzero().item()
     starts = torch.tensor([[[end - length + 1, 0], [end - 2 * length, 0]]])  # ends with the game, and one before
-    _, seg_rewards, seg_ends = pool.segments(starts)
+    _, _, seg_rewards, seg_ends = pool.segments(starts)
     returns = oracle_returns(seg_rewards, seg_ends, penalty)
     assert returns.tolist() == [[seg_rewards[0, 0].sum().item() - penalty, seg_rewards[0, 1].sum().item()]]
     if penalised:  # a game over is worse than anything a random player scores in the other clip
@@ -236,10 +249,16 @@ def test_preference_run_logs_and_saves(run_script, tmp_path):
     assert logged["reward/labels"][0] == 4 and logged["reward/labels"][-1] == 10  # 4 before RL, all by the end
     assert "SPS=" in proc.stdout and "random-policy phase" in proc.stdout
     checkpoint = torch.load(next(run_dir.glob("*.cleanrl_model")), weights_only=False)
-    preferences = checkpoint["preferences"]
-    assert preferences["frames"].shape == (8, 2, 28, 84, 84) and preferences["frames"].dtype == torch.uint8
-    assert preferences["num_added"] == 10 and set(preferences["mu"].tolist()) <= {0.0, 0.5, 1.0}
-    assert "agent" in checkpoint and "reward_ensemble" in checkpoint
+    assert "agent" in checkpoint and "reward_ensemble" in checkpoint and checkpoint["bootstrap_counts"].shape == (8, 3)
+    # every label is on disk, the oracle's with the returns it judged by; the last 8 were trained on
+    db = PreferenceDB(str(run_dir / "preferences.sqlite"), 8, 25, "breakout", 3)
+    assert db.sync() == 10 and len(db) == 8
+    assert db.frames.shape == (8, 2, 28, 84, 84) and db.frames.dtype == torch.uint8
+    assert torch.equal(db.mu, oracle_label(db.true_returns)) and set(db.mu.tolist()) <= {0.0, 0.5, 1.0}
+    with sqlite3.connect(run_dir / "preferences.sqlite") as con:
+        rows = con.execute("SELECT teacher, length(actions), length(obs) FROM labels").fetchall()
+    assert len(rows) == 10 and {(teacher, actions) for teacher, actions, _ in rows} == {("oracle", 2 * 25)}
+    assert max(size for _, _, size in rows) < 2 * 28 * 84 * 84 / 10  # compressed
 
 
 def test_true_reward_baseline_run(run_script, tmp_path):
@@ -262,6 +281,7 @@ def test_true_reward_baseline_run(run_script, tmp_path):
         (["--segment-length", "2000"], "--segment-length"),
         (["--total-timesteps", "20000"], "label budget too large"),
         (["--total-timesteps", "50"], "less than one rollout"),
+        (["--reward-source", "env", "--teacher", "human"], "need --reward-source pref"),
     ],
 )
 def test_bad_input_gives_one_line_error(run_script, flags, message):
