@@ -95,18 +95,17 @@ def stored_labels(run_dir: Path) -> list[tuple]:
         return con.execute("SELECT id, teacher, mu, obs, actions FROM labels ORDER BY id").fetchall()
 
 
-def test_chromium_shows_two_playing_clips_and_answers_reach_the_reward_model(tmp_path):
+def answer_in_chromium(run: Run, answers: list[tuple[str, str]], on_query=None) -> dict:
+    """Answers the run's queries on its page in headless Chromium, each once both its clips play, by ("click",
+    selector) or ("key", key); `on_query(query_id)` sees each query first. Returns the page's /api/status after."""
     from playwright.sync_api import sync_playwright
 
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
     assert chromium, "the browser test needs Debian's chromium package: apt-get install chromium"
-    run = Run(tmp_path, *TINY_HUMAN)
     with sync_playwright() as playwright:
         browser = playwright.chromium.launch(executable_path=chromium, args=["--no-sandbox"])
         page = browser.new_page()
         page.goto(run.url)
-        # clicks and keys: left, right, can't tell, equal, left; can't tell is dropped, so 4 labels are saved
-        answers = [("click", "#btn-left"), ("key", "ArrowRight"), ("key", "4"), ("click", "#btn-equal"), ("key", "1")]
         previous = None
         for kind, what in answers:
             page.wait_for_function(
@@ -117,10 +116,21 @@ def test_chromium_shows_two_playing_clips_and_answers_reach_the_reward_model(tmp
                 arg=previous, timeout=180_000,
             )  # fmt: skip
             previous = page.evaluate("current")
-            page.click(what) if kind == "click" else page.keyboard.press(what)
-            page.wait_for_function("text => document.getElementById('message').textContent !== ''", arg="")
+            if on_query:
+                on_query(previous)
+            with page.expect_response(lambda response: response.url.endswith("/api/answer")) as reply:
+                page.click(what) if kind == "click" else page.keyboard.press(what)
+            assert reply.value.ok
         status = page.evaluate("fetch('/api/status').then(r => r.json())")
         browser.close()
+    return status
+
+
+def test_chromium_shows_two_playing_clips_and_answers_reach_the_reward_model(tmp_path):
+    run = Run(tmp_path, *TINY_HUMAN)
+    # clicks and keys: left, right, can't tell, equal, left; can't tell is dropped, so 4 labels are saved
+    answers = [("click", "#btn-left"), ("key", "ArrowRight"), ("key", "4"), ("click", "#btn-equal"), ("key", "1")]
+    status = answer_in_chromium(run, answers)
     assert status["labels"] >= 3 and status["wanted"] >= 4  # the page's progress line has the schedule's numbers
     output = run.finish()
     assert "waiting for the initial labels before RL starts: 0/4" in output

@@ -1,8 +1,9 @@
-"""The human teacher of prefa2c_atari.py: a real run's clips and answers over HTTP, a run killed with kill -9 in the
-middle of labeling then resumed, --preferences into a new oracle run, and the one-line errors. Each run is tiny and
-real: PongNoFrameskip-v4 in ALE, 2 envs."""
+"""The human teacher of prefa2c_atari.py: a real run's labeling page in headless Chromium, its clips and the
+answers in the database, a run killed with kill -9 in the middle of labeling then resumed, --preferences into a new
+oracle run, and the one-line errors. Each run is tiny and real: PongNoFrameskip-v4 in ALE, 2 envs."""
 
 import os
+import re
 import signal
 import socket
 import zlib
@@ -12,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import assert_one_line_error
-from test_human_teacher import Run, stored_labels
+from test_human_teacher import Run, answer_in_chromium, stored_labels
 
 from prefa2c_atari import PreferenceDB, RewardEnsemble
 
@@ -32,16 +33,21 @@ def frames_of(row) -> np.ndarray:
     return np.frombuffer(zlib.decompress(row[3]), np.uint8).reshape(2, FRAMES, 84, 84)
 
 
-def test_clips_play_at_game_speed_and_answers_reach_the_database_and_the_reward_model(tmp_path):
+def test_chromium_plays_the_clips_at_game_speed_and_answers_reach_the_database_and_the_reward_model(tmp_path):
     run = Run(tmp_path, *TINY_HUMAN, script=SCRIPT)
-    clips = []
-    for answer in ["left", "right", "cant_tell", "equal"]:  # can't tell is dropped: a fourth query replaces it
-        query_id = run.next_query()
+    clips = {}  # per query, in the order asked: both sides' clips, as the page got them
+
+    def fetch_clips(query_id):
         pair = [run.request(f"/clip/{query_id}/{side}") for side in (0, 1)]
         assert [status for status, _ in pair] == [200, 200]
         assert all(clip[:4] == b"\x1a\x45\xdf\xa3" for _, clip in pair)  # WebM (EBML) files
-        assert run.answer(query_id, answer) == (200, {"saved": answer != "cant_tell", "id": query_id})
-        clips += [[clip for _, clip in pair]] if answer != "cant_tell" else []
+        clips[query_id] = [clip for _, clip in pair]
+
+    # clicks and keys: left, right, can't tell, equal; can't tell is dropped, and a fourth query replaces it
+    answers = [("click", "#btn-left"), ("key", "ArrowRight"), ("key", "4"), ("click", "#btn-equal")]
+    status = answer_in_chromium(run, answers, fetch_clips)
+    assert status["labels"] >= 2 and status["wanted"] == 3  # the page's progress line has the schedule's numbers
+    del clips[list(clips)[2]]
     output = run.finish()
     assert "waiting for the initial labels before RL starts: 0/3" in output
     assert "global_step=2500, SPS=" in output  # RL ran to the end while the later queries waited, unanswered
@@ -50,7 +56,7 @@ def test_clips_play_at_game_speed_and_answers_reach_the_database_and_the_reward_
     labels = stored_labels(run_dir)
     assert [(teacher, mu) for _, teacher, mu, _, _ in labels] == [("human", 1.0), ("human", 0.0), ("human", 0.5)]
     assert all(len(actions) == 2 * SEGMENT for *_, actions in labels)
-    for row, pair in zip(labels, clips, strict=True):
+    for row, pair in zip(labels, clips.values(), strict=True):
         frames = frames_of(row)
         for side, clip in enumerate(pair):
             meta = iio.immeta(clip, extension=".webm")
@@ -84,7 +90,7 @@ def kill_9(run: Run) -> None:
 def test_kill_9_while_labeling_then_resume_keeps_every_label_and_continues(tmp_path):
     # killed while RL waits for the initial labels: nothing is learnt yet, the resumed run collects its random
     # rollouts again and asks only the initial label still missing
-    run = Run(tmp_path, *TINY_HUMAN, script=SCRIPT)
+    run = Run(tmp_path, *TINY_HUMAN, "--checkpoint-interval", "0", script=SCRIPT)
     for answer in ["left", "right"]:
         assert run.answer(run.next_query(), answer)[0] == 200
     kill_9(run)
@@ -94,17 +100,24 @@ def test_kill_9_while_labeling_then_resume_keeps_every_label_and_continues(tmp_p
     resumed = Run(tmp_path, "--resume", f"runs/{run_dir.name}", script=SCRIPT)
     assert "at global_step=0 with 2 labels, the random-policy phase again" in resumed.wait_for("resumed ")
     assert resumed.answer(resumed.next_query(), "equal")[0] == 200  # the third initial label: RL starts
-    # killed in RL, right after an answer: the checkpoint after the reward pre-training is the one resumed
-    assert resumed.answer(resumed.next_query(), "left")[0] == 200
+    assert resumed.answer(resumed.next_query(), "left")[0] == 200  # the fourth, asked in RL
+    resumed.next_query()  # the fifth is asked (after about 60 RL rollouts): killed before it is answered
     kill_9(resumed)
     kept = stored_labels(run_dir)
     assert [mu for _, _, mu, _, _ in kept] == [1.0, 0.0, 0.5, 1.0]
+    # the resumed run's random-policy phase drew new random numbers: it did not ask an answered pair again
+    assert not any(np.array_equal(frames_of(kept[2]), frames_of(row)) for row in kept[:2])
 
+    # resumed in RL, from the checkpoint of the last iteration (--checkpoint-interval 0), whose schedule wants the
+    # fifth label: it asks again once its segment pool, which starts empty, holds a segment
     again = Run(tmp_path, "--resume", f"runs/{run_dir.name}", script=SCRIPT)
-    assert "at global_step=150 with 4 labels" in again.wait_for("resumed ")  # after the 15 random rollouts
+    resumed_at = int(re.search(r"at global_step=(\d+) with 4 labels", again.wait_for("resumed ")).group(1))
+    assert resumed_at >= 760  # 15 random rollouts and 61 in RL: the fifth label is due at RL step 610
+    assert again.answer(again.next_query(), "right")[0] == 200
     output = again.finish()
     assert "random-policy phase" not in output and "global_step=2500, SPS=" in output  # it ran to the end
-    assert stored_labels(run_dir) == kept  # nobody answered the new run's queries
+    kept = stored_labels(run_dir)
+    assert [mu for _, _, mu, _, _ in kept] == [1.0, 0.0, 0.5, 1.0, 0.0]
     assert len(list((tmp_path / "runs").iterdir())) == 1  # the same run, continued in its own folder
 
     # --preferences: a new oracle run starts from these labels, adds its own to its own database; killed in RL and
@@ -112,15 +125,15 @@ def test_kill_9_while_labeling_then_resume_keeps_every_label_and_continues(tmp_p
     flags = [*TINY, "--num-labels", "8", "--initial-labels", "6", "--pretrain-epochs", "2", "--exp-name", "reuse",
              "--checkpoint-interval", "0"]  # fmt: skip
     new_run = Run(tmp_path, *flags, "--preferences", str(run_dir / "preferences.sqlite"), script=SCRIPT, page=False)
-    new_run.wait_for("global_step=400, SPS=")  # in RL, after 30 random rollouts: a checkpoint every iteration
+    new_run.wait_for("global_step=400, SPS=")  # in RL, after 30 random rollouts
     kill_9(new_run)
     (new_dir,) = (tmp_path / "runs").glob("*reuse*")
     resumed = Run(tmp_path, "--resume", str(new_dir), script=SCRIPT, page=False)
     assert "with 6 labels" in resumed.wait_for("resumed ")
     assert "global_step=2500, SPS=" in resumed.finish()
     new_labels = stored_labels(new_dir)
-    assert [row[1:] for row in new_labels[:4]] == [row[1:] for row in kept]
-    assert len(new_labels) == 8 and {row[1] for row in new_labels[4:]} == {"oracle"}
+    assert [row[1:] for row in new_labels[:5]] == [row[1:] for row in kept]
+    assert len(new_labels) == 8 and {row[1] for row in new_labels[5:]} == {"oracle"}
 
 
 @pytest.mark.parametrize(
