@@ -105,8 +105,8 @@ class Args:
     label_schedule_horizon: float = 5e6
     """T0 of the label rate, proportional to T0 / (T + T0) at RL step T (App. A.2: 5e6)"""
     label_buffer_size: int = 3000
-    """labels trained on, the latest (App. A.2: 3,000; the database on disk keeps all); each holds 2 x 28 uint8
-    frames of 84x84 in memory, 395 KB: 1.1 GiB for 3,000 (on disk, compressed: 4-21 KB by game)"""
+    """labels trained on, the latest (App. A.2: 3,000), each 2 x 28 uint8 frames of 84x84, 395 KB: 1.1 GiB for 3,000;
+    the database on disk keeps all, zlib-compressed: 4-21 KB a label, by game"""
     pretrain_epochs: int = 200
     """epochs over the initial labels before RL starts"""
     reward_pairs_per_step: float = 0.1
@@ -124,7 +124,7 @@ class Args:
     episode_end_penalty: float = 10000.0
     """points the oracle takes off a clip in which the game ends, in all games but Pong (App. A); > any clip's score"""
     teacher: Literal["oracle", "human"] = "oracle"
-    """`oracle`: the synthetic teacher prefers the higher game score; `human`: you, on a web page (see README)"""
+    """`oracle`: the synthetic teacher prefers the higher score, game ends penalised; `human`: you, on a web page"""
     label_host: str = "127.0.0.1"
     """`--teacher human`: the address the labeling page listens on (the default is reachable from this machine only)"""
     label_port: int = 8765
