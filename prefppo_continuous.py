@@ -851,11 +851,14 @@ def save_checkpoint(path: str, **state):
 
 
 def load_checkpoint(run_dir: str) -> dict:
+    """The checkpoint of `run_dir`, its arguments as Args with `resume` set."""
     path = os.path.join(run_dir, "checkpoint.pt")
     if not os.path.exists(path):
         fail(f"no checkpoint at {path}: --resume takes the folder of a run of this script, runs/<run_name>")
     try:
-        return torch.load(path, weights_only=False)
+        checkpoint = torch.load(path, weights_only=False)
+        checkpoint["args"] = Args(**(checkpoint["args"] | {"resume": run_dir}))  # fails for another script's run
+        return checkpoint
     except Exception as e:
         fail(f"{path} cannot be read ({e}); the run's labels are safe in its preferences.sqlite, see --preferences")
 
@@ -885,7 +888,7 @@ if __name__ == "__main__":
         if args.preferences:
             fail("--resume continues a run with its own labels; --preferences starts a new one: give one of them")
         checkpoint = load_checkpoint(args.resume)
-        args = Args(**(checkpoint["args"] | {"resume": args.resume}))
+        args = checkpoint["args"]
     if args.capture_video or args.teacher == "human":
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; read when mujoco is first imported
     check_args(args)
@@ -938,7 +941,7 @@ if __name__ == "__main__":
         try:
             db_path = f"{run_dir}/preferences.sqlite"
             db = PreferenceDB(db_path, args.segment_length, obs_dim, act_dim, args.ensemble_size)
-            if args.preferences:
+            if args.preferences and not args.resume:  # a resumed run has them already
                 db.copy_from(args.preferences)
         except ValueError as e:
             fail(str(e))
@@ -950,14 +953,16 @@ if __name__ == "__main__":
         train_loss = val_loss = val_accuracy = torch.full((args.ensemble_size,), math.nan)
         state_dim = envs.call("state_vector")[0].shape[0] if args.teacher == "human" else 0
         if args.teacher == "human":
-            import labeling  # optional machinery, not the algorithm
-
             try:
+                import labeling  # optional machinery, not the algorithm
+
                 teacher = labeling.HumanTeacher(
                     lambda: SegmentRenderer(args.env_id),
                     lambda pair, mu: db.persist([pair[0]], [pair[1]], [mu], [pair[2]], "human"),
                     args.label_host, args.label_port,
                 )  # fmt: skip
+            except ImportError as e:
+                fail(f"--teacher human needs the labeling page's packages, see requirements.txt ({e})")
             except OSError as e:
                 fail(
                     f"the labeling page cannot listen on {args.label_host}:{args.label_port} ({e}); try --label-port 0"

@@ -30,17 +30,18 @@ OBS_DIM, ACT_DIM, SEGMENT = 17, 6, 30
 
 
 class Run:
-    """A script running in the background; its output is collected by a thread so that it never blocks."""
+    """A script running in the background; its output is collected by a thread so that it never blocks. With
+    `page`, it has a labeling page, whose address it waits for."""
 
-    def __init__(self, cwd: Path, *args: str):
+    def __init__(self, cwd: Path, *args: str, script: str = "prefppo_continuous.py", page: bool = True):
         env = dict(os.environ, OMP_NUM_THREADS="1", MUJOCO_GL="egl", PYTHONUNBUFFERED="1")
         self.proc = subprocess.Popen(
-            [sys.executable, str(REPO / "prefppo_continuous.py"), "--no-cuda", *args], cwd=cwd, env=env,
+            [sys.executable, str(REPO / script), "--no-cuda", *args], cwd=cwd, env=env,
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         )  # fmt: skip
         self.lines: list[str] = []
         threading.Thread(target=lambda: self.lines.extend(self.proc.stdout), daemon=True).start()
-        self.url = re.search(r"label at (http://\S+)", self.wait_for("label at ")).group(1)
+        self.url = re.search(r"label at (http://\S+)", self.wait_for("label at ")).group(1) if page else None
 
     @property
     def output(self) -> str:
@@ -94,18 +95,17 @@ def stored_labels(run_dir: Path) -> list[tuple]:
         return con.execute("SELECT id, teacher, mu, obs, actions FROM labels ORDER BY id").fetchall()
 
 
-def test_chromium_shows_two_playing_clips_and_answers_reach_the_reward_model(tmp_path):
+def answer_in_chromium(run: Run, answers: list[tuple[str, str]], on_query=None) -> dict:
+    """Answers the run's queries on its page in headless Chromium, each once both its clips play, by ("click",
+    selector) or ("key", key); `on_query(query_id)` sees each query first. Returns the page's /api/status after."""
     from playwright.sync_api import sync_playwright
 
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
     assert chromium, "the browser test needs Debian's chromium package: apt-get install chromium"
-    run = Run(tmp_path, *TINY_HUMAN)
     with sync_playwright() as playwright:
         browser = playwright.chromium.launch(executable_path=chromium, args=["--no-sandbox"])
         page = browser.new_page()
         page.goto(run.url)
-        # clicks and keys: left, right, can't tell, equal, left; can't tell is dropped, so 4 labels are saved
-        answers = [("click", "#btn-left"), ("key", "ArrowRight"), ("key", "4"), ("click", "#btn-equal"), ("key", "1")]
         previous = None
         for kind, what in answers:
             page.wait_for_function(
@@ -116,10 +116,21 @@ def test_chromium_shows_two_playing_clips_and_answers_reach_the_reward_model(tmp
                 arg=previous, timeout=180_000,
             )  # fmt: skip
             previous = page.evaluate("current")
-            page.click(what) if kind == "click" else page.keyboard.press(what)
-            page.wait_for_function("text => document.getElementById('message').textContent !== ''", arg="")
+            if on_query:
+                on_query(previous)
+            with page.expect_response(lambda response: response.url.endswith("/api/answer")) as reply:
+                page.click(what) if kind == "click" else page.keyboard.press(what)
+            assert reply.value.ok
         status = page.evaluate("fetch('/api/status').then(r => r.json())")
         browser.close()
+    return status
+
+
+def test_chromium_shows_two_playing_clips_and_answers_reach_the_reward_model(tmp_path):
+    run = Run(tmp_path, *TINY_HUMAN)
+    # clicks and keys: left, right, can't tell, equal, left; can't tell is dropped, so 4 labels are saved
+    answers = [("click", "#btn-left"), ("key", "ArrowRight"), ("key", "4"), ("click", "#btn-equal"), ("key", "1")]
+    status = answer_in_chromium(run, answers)
     assert status["labels"] >= 3 and status["wanted"] >= 4  # the page's progress line has the schedule's numbers
     output = run.finish()
     assert "waiting for the initial labels before RL starts: 0/4" in output
@@ -213,7 +224,8 @@ def test_kill_9_while_labeling_then_resume_keeps_every_label_and_continues(tmp_p
 
 
 @pytest.mark.parametrize(
-    "problem", ["not a database", "other env", "resume and preferences", "no checkpoint", "port in use"]
+    "problem",
+    ["not a database", "other env", "resume and preferences", "no checkpoint", "other script's run", "port in use"],
 )
 def test_bad_label_files_resume_and_port_give_one_line_errors(run_script, tmp_path, problem):
     bad = tmp_path / "bad.sqlite"
@@ -228,6 +240,10 @@ def test_bad_label_files_resume_and_port_give_one_line_errors(run_script, tmp_pa
         args, message = ["--preferences", str(bad)], "holds segments of"
     elif problem == "resume and preferences":
         args, message = ["--resume", "runs/x", "--preferences", str(bad)], "give one of them"
+    elif problem == "other script's run":
+        (tmp_path / "other").mkdir()
+        torch.save({"args": {"num_envs": 16, "initial_labels": 500}}, tmp_path / "other" / "checkpoint.pt")
+        args, message = ["--resume", str(tmp_path / "other")], "cannot be read"
     else:
         args, message = ["--resume", str(tmp_path / "nowhere")], "no checkpoint at"
     tiny = ["--env-id", "Hopper-v5", "--num-labels", "8", "--num-steps", "128", "--total-timesteps", "768"]
