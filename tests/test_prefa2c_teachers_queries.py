@@ -53,7 +53,8 @@ def test_diverse_picker_spreads_the_batch_where_disagreement_picks_a_cluster():
         frames[t, row : row + 14, 30:50] = 255
         frames[t, 0, 0] = (255 if t < 100 else 200) if t % 2 == 0 else 0  # what the members disagree on
     pool = SegmentPool(pool_size=steps, num_envs=1, segment_length=1)
-    pool.add(frames.view(steps, 1, 1, 84, 84).expand(-1, -1, 4, -1, -1), torch.zeros(steps, 1), torch.zeros(steps, 1))
+    stacks = frames.view(steps, 1, 1, 84, 84).expand(-1, -1, 4, -1, -1)
+    pool.add(stacks, torch.zeros(steps, 1, dtype=torch.long), torch.zeros(steps, 1), torch.zeros(steps, 1))
     cluster = torch.stack([torch.arange(10, 50, 2), torch.arange(11, 51, 2)], 1)  # even vs odd: 255 vs 0
     spread = torch.stack([torch.arange(100, 300, 10), torch.arange(101, 301, 10)], 1)  # 200 vs 0
     calm = torch.stack([torch.arange(102, 302, 10), torch.arange(104, 304, 10)], 1)  # 200 vs 200
