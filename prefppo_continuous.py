@@ -952,6 +952,7 @@ if __name__ == "__main__":
         num_asked = len(db)  # queries put to the teacher: the budget counts skipped ones too (B-Pref)
         train_loss = val_loss = val_accuracy = torch.full((args.ensemble_size,), math.nan)
         state_dim = envs.call("state_vector")[0].shape[0] if args.teacher == "human" else 0
+        teacher = None  # the human teacher's page, with `--teacher human`
         if args.teacher == "human":
             try:
                 import labeling  # optional machinery, not the algorithm
@@ -1069,15 +1070,7 @@ if __name__ == "__main__":
                 else:
                     num_new = wanted - num_asked
                 if num_new > 0:
-                    num_asked += ask_teacher(
-                        args,
-                        reward_ensemble,
-                        db,
-                        pool,
-                        num_new,
-                        device,
-                        human=teacher if args.teacher == "human" else None,
-                    )
+                    num_asked += ask_teacher(args, reward_ensemble, db, pool, num_new, device, human=teacher)
                 if args.teacher != "human" or iteration != pretrain_iteration or len(db) >= wanted:
                     break
                 # the initial labels are the reward model's first training set: RL waits for them (App. A.1)
