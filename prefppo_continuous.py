@@ -39,7 +39,7 @@ class Args:
     capture_video: bool = False
     """whether to capture videos of the agent's performance (check out `videos` folder)"""
     save_model: bool = False
-    """whether to save the final policy and reward ensemble into `runs/{run_name}` (labels and checkpoints always are)"""
+    """whether to save the final policy and reward ensemble into `runs/{run_name}` (labels, checkpoints: always)"""
     resume: str | None = None
     """continue a stopped or killed run from its folder `runs/<run_name>`, with that run's arguments"""
 
