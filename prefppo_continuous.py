@@ -783,7 +783,7 @@ def ask_teacher(args, reward_ensemble, db, pool, num_queries, device, anchor_poo
         cand_obs, cand_actions, cand_rewards, cand_states = (torch.stack(pair, 1) for pair in pairs)
     picked = pick_queries(
         reward_ensemble, cand_obs.to(device), cand_actions.to(device), num_queries, args.query_selection,
-        args.diverse_multiplier, db.obs[: len(db)],
+        args.diverse_multiplier, db.obs,
     )  # fmt: skip
     if human is not None:  # what the page stores with the answer: the segments and their true returns
         for i in picked:
