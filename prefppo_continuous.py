@@ -84,11 +84,9 @@ class Args:
     # Preference learning arguments (Sec. 2.2 and App. A.1 of the paper)
     reward_source: Literal["pref", "env"] = "pref"
     """`pref`: PPO on the reward learned from preferences; `env`: plain PPO on the env's true reward (the baseline)"""
-    fixed_horizon: bool | None = None
-    """fixed-horizon episodes, unhealthy states penalised instead of ended (App. A); default: on for `pref` only"""
-    fall_reset: bool = False
-    """with fixed horizon: a fall resets the env with no done signal (as App. A.2 resets Atari games), and the oracle
-    counts it as losing a whole episode's healthy bonus (as its Atari oracle penalises a game over)"""
+    fixed_horizon: bool = False
+    """the paper's fixed-horizon episodes (App. A): unhealthy states penalised instead of ended. Off by default: the
+    episode ends as in the standard env and a segment that reaches the end goes on in an absorbing state of reward 0"""
     num_labels: int = 1400
     """the label budget: preference queries answered over the whole run"""
     segment_length: int | None = None
@@ -191,8 +189,6 @@ def check_args(args: Args) -> None:
     args.batch_size = args.num_envs * args.num_steps
     args.minibatch_size = args.batch_size // args.num_minibatches
     args.num_iterations = args.total_timesteps // args.batch_size
-    if args.fixed_horizon is None:
-        args.fixed_horizon = args.reward_source == "pref"
     if args.num_iterations < 1:
         fail(f"--total-timesteps {args.total_timesteps} is less than one rollout ({args.batch_size} steps)")
     if args.reward_source == "env":
@@ -253,26 +249,27 @@ def check_args(args: Args) -> None:
 # ---------------------------------------------------------------------------------------------------------------
 # Environment
 # ---------------------------------------------------------------------------------------------------------------
-# What the oracle sees of the task in fixed-horizon episodes: rl-teacher's reward terms (rl_teacher/envs.py, by one of
+# What the oracle sees of the task: rl-teacher's reward terms (rl_teacher/envs.py, by one of
 # the paper's authors) without control costs, which a rater cannot see.
 TEACHER_REWARD = {"Hopper": "reward_forward", "Walker2d": "reward_forward", "Ant": "reward_forward",
                   "HalfCheetah": "reward_forward", "Swimmer": "reward_forward", "Reacher": "reward_dist"}  # fmt: skip
 
 
-class FixedHorizon(gym.Wrapper):
-    """With `fixed_horizon`: hides termination from the learner and the reward model (App. A: a done signal leaks
-    reward information) and pays the reward the oracle judges by, where being unhealthy is penalised instead.
-    Always reports the return the *standard* env would have given, for evaluation against published PPO numbers."""
+class OracleReward(gym.Wrapper):
+    """With `oracle_reward`, pays the reward the oracle judges by; with `fixed_horizon`, also hides termination from
+    the learner and the reward model (App. A: a done signal leaks reward information), a state where the standard env
+    would have ended being penalised instead. Always reports the return the *standard* env would have given, for
+    evaluation against published PPO numbers."""
 
-    def __init__(self, env: gym.Env, fixed_horizon: bool, fall_reset: bool = False):
+    def __init__(self, env: gym.Env, fixed_horizon: bool, oracle_reward: bool = False):
         super().__init__(env)
-        self.fixed_horizon, self.fall_reset = fixed_horizon, fixed_horizon and fall_reset
-        self.teacher_reward = TEACHER_REWARD.get(env.spec.name) if fixed_horizon else None
+        self.fixed_horizon = fixed_horizon
+        self.teacher_reward = TEACHER_REWARD.get(env.spec.name) if fixed_horizon or oracle_reward else None
         self.healthy_reward = getattr(env.unwrapped, "_healthy_reward", 0.0)
 
     def reset(self, **kwargs):
         self.standard_return, self.standard_length, self.standard_done = 0.0, 0, False
-        self.training_return, self.steps = 0.0, 0
+        self.training_return = 0.0
         return self.env.reset(**kwargs)
 
     def step(self, action):
@@ -286,11 +283,6 @@ class FixedHorizon(gym.Wrapper):
         if self.teacher_reward is not None:
             # instead of termination, a state where the standard env would have ended costs its healthy bonus
             reward = info[self.teacher_reward] + (self.healthy_reward if healthy else -self.healthy_reward)
-        self.steps += 1
-        if self.fall_reset and not healthy:
-            reward -= self.healthy_reward * (self.spec.max_episode_steps - 1)
-            obs, _ = self.env.reset()  # the inner time limit restarts; the fixed horizon counts on
-        truncated = truncated or (self.fall_reset and self.steps >= self.spec.max_episode_steps)
         self.training_return += float(reward)
         if self.fixed_horizon:
             terminated = False
@@ -305,19 +297,19 @@ def make_mujoco(env_id: str, fixed_horizon: bool, **kwargs) -> gym.Env:
     if fixed_horizon:
         try:
             return gym.make(env_id, terminate_when_unhealthy=False, **kwargs)
-        except TypeError:  # HalfCheetah, Swimmer, ...: nothing to switch off, FixedHorizon hides the rest
+        except TypeError:  # HalfCheetah, Swimmer, ...: nothing to switch off, OracleReward hides the rest
             pass
     return gym.make(env_id, **kwargs)
 
 
-def make_env(env_id, idx, capture_video, run_name, fixed_horizon, fall_reset=False):
+def make_env(env_id, idx, capture_video, run_name, fixed_horizon, oracle_reward=False):
     def thunk():
         if capture_video and idx == 0:
             env = make_mujoco(env_id, fixed_horizon, render_mode="rgb_array")
             env = gym.wrappers.RecordVideo(env, f"videos/{run_name}")
         else:
             env = make_mujoco(env_id, fixed_horizon)
-        env = FixedHorizon(env, fixed_horizon, fall_reset)
+        env = OracleReward(env, fixed_horizon, oracle_reward)
         return gym.wrappers.ClipAction(env)
 
     return thunk
@@ -383,9 +375,12 @@ class RewardEnsemble(nn.Module):
         self.register_buffer("reward_std", torch.ones(()))
 
     def member_rewards(self, obs, actions):
-        """Per-step reward of every member: (..., D) -> (K, ...)."""
-        x = torch.cat([obs, actions], -1)
-        return self.net(x.reshape(-1, x.shape[-1])).reshape(-1, *x.shape[:-1])
+        """Per-step reward of every member: (..., D) -> (K, ...). A NaN observation is a step after the episode ended,
+        in the absorbing state, which earns 0 (as the env's reward does): this pins the offset of the learned reward."""
+        ended = obs.isnan().any(-1)
+        x = torch.cat([obs, actions], -1).nan_to_num()
+        rewards = self.net(x.reshape(-1, x.shape[-1])).reshape(-1, *x.shape[:-1])
+        return rewards.masked_fill(ended, 0.0)
 
     def segment_returns(self, seg_obs, seg_actions):
         """Summed, undiscounted reward of each segment per member (Eq. 1): (..., L, D) -> (K, ...)."""
@@ -400,14 +395,16 @@ class RewardEnsemble(nn.Module):
         return (((members - self.member_mean) / self.member_std).mean(-1) - self.reward_mean) / self.reward_std
 
     @torch.no_grad()
-    def fit_normalization(self, obs, actions):
-        """Sets every member, and their mean, to zero mean and unit std on the given steps; returns their reward."""
+    def fit_normalization(self, obs, actions, center=True):
+        """Sets every member, and their mean, to zero mean and unit std on the given steps; returns their reward.
+        Without `center` only the scale is set: once comparisons with ended segments have fixed the reward of living
+        against the absorbing state's 0, a shift would change which is better, ending the episode or going on."""
         self.eval()
         members = self.member_rewards(obs, actions).flatten(1)
-        self.member_mean, self.member_std = members.mean(1), members.std(1).clamp_min(1e-8)
+        self.member_mean, self.member_std = members.mean(1) * center, members.std(1).clamp_min(1e-8)
         self.reward_mean.zero_(), self.reward_std.fill_(1.0)
         reward = self.normalize(members)
-        self.reward_mean, self.reward_std = reward.mean(), reward.std().clamp_min(1e-8)
+        self.reward_mean, self.reward_std = reward.mean() * center, reward.std().clamp_min(1e-8)
         return ((reward - self.reward_mean) / self.reward_std).reshape(obs.shape[:-1])
 
     def l2_penalty(self):
@@ -573,20 +570,29 @@ def train_reward_ensemble(
 # Query picker
 # ---------------------------------------------------------------------------------------------------------------
 class SegmentPool:
-    """The latest rollouts, raw, from which candidate segments are cut; a segment never spans an episode end.
-    Simulator states are kept only for the human teacher, to draw the clips (zero-width otherwise)."""
+    """The latest rollouts, raw, from which candidate segments are cut. A segment never spans a time limit; one that
+    reaches a termination goes on in the absorbing state (NaN observations and actions, reward 0), so that a clip
+    that falls is compared with one that does not. Simulator states are kept only for the human teacher, to draw the
+    clips (zero-width otherwise); the absorbing state shows the last one."""
 
     def __init__(self, num_rollouts: int, segment_length: int):
         self.rollouts = deque(maxlen=num_rollouts)
         self.segment_length = segment_length
 
-    def add(self, raw_obs, actions, true_rewards, sim_states, episode_ends):
+    def add(self, raw_obs, actions, true_rewards, sim_states, episode_ends, terminations=None):
         num_steps, L = raw_obs.shape[0], self.segment_length
-        ends_before = torch.cat([torch.zeros_like(episode_ends[:1]), episode_ends.cumsum(0)])  # (T+1, E)
-        # start t is valid when no episode ends on steps t .. t+L-2 (it may end on the segment's last step)
-        ends_inside = ends_before[L - 1 : num_steps] - ends_before[: num_steps - L + 1]
-        starts = (ends_inside == 0).nonzero()  # (m, 2): step, env
-        self.rollouts.append((raw_obs.cpu(), actions.cpu(), true_rewards.cpu(), sim_states.cpu(), starts.cpu()))
+        steps = torch.arange(num_steps, device=episode_ends.device).unsqueeze(1).expand_as(episode_ends)
+        # the first step at or after each step on which an episode ends (num_steps + L if none)
+        next_end = torch.where(episode_ends.bool(), steps, num_steps + L).flip(0).cummin(0).values.flip(0)
+        next_end, steps = next_end[: num_steps - L + 1], steps[: num_steps - L + 1]
+        terminations = torch.zeros_like(episode_ends) if terminations is None else terminations
+        ends_in_termination = terminations.bool().gather(0, next_end.clamp_max(num_steps - 1)) & (next_end < num_steps)
+        # start t is valid when no time limit comes before its last step (a termination may come anywhere)
+        valid = (next_end >= steps + L - 1) | ends_in_termination
+        lengths = (next_end - steps + 1).clamp_max(L)[valid]  # steps before the absorbing state
+        starts = valid.nonzero()  # (m, 2): step, env
+        columns = (raw_obs, actions, true_rewards, sim_states)
+        self.rollouts.append((*(x.cpu() for x in columns), torch.cat([starts, lengths[:, None]], 1).cpu()))
 
     def typical_return(self) -> float:
         """The true return of a segment at the pool's mean reward per step: B-Pref's scale for the skip and equal
@@ -602,9 +608,13 @@ class SegmentPool:
         *columns, starts = zip(*self.rollouts, strict=True)
         starts = torch.cat([torch.nn.functional.pad(s, (1, 0), value=i) for i, s in enumerate(starts)])
         picked = starts[torch.randint(len(starts), (num,))]
-        rollout, env = picked[:, :1], picked[:, 2:]
-        steps = picked[:, 1:2] + torch.arange(self.segment_length)
-        return tuple(torch.stack(column)[rollout, steps, env] for column in columns)
+        rollout, env, length = picked[:, :1], picked[:, 2:3], picked[:, 3:]
+        offsets = torch.arange(self.segment_length)
+        ended = offsets >= length  # (n, L): the absorbing state
+        steps = picked[:, 1:2] + torch.minimum(offsets, length - 1)  # which repeats the last step's state
+        obs, actions, rewards, states = (torch.stack(column)[rollout, steps, env] for column in columns)
+        nan = ended.unsqueeze(-1)
+        return obs.masked_fill(nan, math.nan), actions.masked_fill(nan, math.nan), rewards.masked_fill(ended, 0), states
 
     def sample_pairs(self, num_pairs: int):
         """Pairs of segments: obs (n, 2, L, D), actions (n, 2, L, A), true rewards (n, 2, L), states (n, 2, L, S)."""
@@ -699,6 +709,7 @@ def pick_queries(
         return variance.topk(num_queries).indices.cpu()
     disputed = variance.topk(min(len(variance), diverse_multiplier * num_queries)).indices  # most disputed first
     # a pair's features: both segments' states, each observation dimension scaled by its std over the candidates
+    seg_obs, asked_obs = seg_obs.nan_to_num(), None if asked_obs is None else asked_obs.nan_to_num()  # absorbing: 0
     scale = seg_obs[disputed].flatten(0, -2).std(0).clamp_min(1e-6)
     features = (seg_obs[disputed] / scale).flatten(1)
     asked = (asked_obs.to(seg_obs.device) / scale).flatten(1) if asked_obs is not None else features[:0]
@@ -917,11 +928,11 @@ if __name__ == "__main__":
     torch.backends.cudnn.deterministic = args.torch_deterministic
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
-    # env setup: fixed-horizon episodes for preference learning (App. A), by default the standard env for the baseline.
+    # env setup: the standard env's episodes, or with --fixed-horizon the paper's (App. A), and the oracle's reward.
     # SAME_STEP autoreset keeps every stored step a real transition (gymnasium 1.x defaults to NEXT_STEP).
     envs = gym.vector.SyncVectorEnv(
         [
-            make_env(args.env_id, i, args.capture_video, run_name, args.fixed_horizon, args.fall_reset)
+            make_env(args.env_id, i, args.capture_video, run_name, args.fixed_horizon, preferences)
             for i in range(args.num_envs)
         ],
         autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
@@ -1052,7 +1063,7 @@ if __name__ == "__main__":
 
         # PREFERENCES: ask the teacher for the labels the schedule wants now, refit the reward, relabel the rollout
         if preferences:
-            pool.add(raw_obs, executed_actions, true_rewards, sim_states, episode_ends)
+            pool.add(raw_obs, executed_actions, true_rewards, sim_states, episode_ends, terminations)
             if dataset is not None and iteration == pretrain_iteration:  # the initial labels, from the dataset
                 initial = labels_wanted(
                     0, rl_total_steps, args.num_labels, args.initial_label_fraction, args.label_schedule_horizon
@@ -1088,7 +1099,11 @@ if __name__ == "__main__":
                         reward_ensemble, reward_optimizer, db, l2_coef, num_updates, args.reward_batch_size,
                         args.label_noise, device, args.reward_loss == "regression",
                     )  # fmt: skip
-                rewards = reward_ensemble.fit_normalization(raw_obs, executed_actions)  # the rollout, relabelled
+                # the offset is fixed only by segments that ended (absorbing state, reward 0); else centre (Sec. 2.2.3)
+                center = not db.obs.isnan().any()
+                rewards = reward_ensemble.fit_normalization(
+                    raw_obs, executed_actions, center
+                )  # the rollout, relabelled
                 writer.add_scalar("reward/labels", len(db), global_step)
                 writer.add_scalar("reward/queries", num_asked, global_step)
                 writer.add_scalar("reward/train_loss", train_loss.mean().item(), global_step)

@@ -32,8 +32,9 @@ CONFIGS = {
     "pref350": ["--num-labels", "350"],
     # diagnostic: the standard env's termination reaches the learner (leaks reward, see pitfalls; not the default)
     "pref1400-term": ["--num-labels", "1400", "--fixed-horizon", "False"],
-    # diagnostic: a fall resets the env without a done signal, as Atari games are reset (App. A.2)
-    "pref1400-fallreset": ["--num-labels", "1400", "--fall-reset"],
+    # the standard termination reaches the learner; an ended segment goes on in the absorbing state (reward 0)
+    "pref1400-absorbing": ["--num-labels", "1400", "--fixed-horizon", "False"],
+    "pref700-absorbing": ["--num-labels", "700", "--fixed-horizon", "False"],
     # issue 6: query pickers at a small budget, where the choice of queries matters most
     "pref350-random": ["--num-labels", "350", "--query-selection", "random"],
     "pref350-disagreement": ["--num-labels", "350", "--query-selection", "disagreement"],

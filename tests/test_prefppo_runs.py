@@ -10,7 +10,7 @@ import torch
 from conftest import scalars
 
 from prefppo_continuous import (
-    FixedHorizon,
+    OracleReward,
     PreferenceDB,
     RewardEnsemble,
     SegmentPool,
@@ -82,7 +82,7 @@ def test_reward_model_learns_from_oracle_labels(tmp_path):
     """Oracle labels on random HalfCheetah rollouts: the ensemble reaches 85% accuracy on fresh pairs."""
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
-    env = FixedHorizon(make_mujoco("HalfCheetah-v5", fixed_horizon=True), fixed_horizon=True)
+    env = OracleReward(make_mujoco("HalfCheetah-v5", fixed_horizon=True), fixed_horizon=True)
     obs_dim, act_dim, length = env.observation_space.shape[0], env.action_space.shape[0], 30
     pool = SegmentPool(10, length)
     obs, _ = env.reset(seed=0)

@@ -10,7 +10,7 @@ from conftest import assert_one_line_error
 
 from prefppo_continuous import (
     Args,
-    FixedHorizon,
+    OracleReward,
     PreferenceDB,
     RewardEnsemble,
     SegmentPool,
@@ -135,9 +135,60 @@ def test_pool_segments_never_cross_an_episode_end():
     assert steps.max() <= num_steps - 1
 
 
+def test_pool_segment_that_reaches_a_termination_goes_on_in_the_absorbing_state():
+    num_steps, num_envs, length = 40, 2, 6
+    ends, terminations = torch.zeros(num_steps, num_envs), torch.zeros(num_steps, num_envs)
+    ends[9, 0] = terminations[9, 0] = 1  # env 0 falls on step 9
+    ends[20, 1] = 1  # env 1 reaches a time limit on step 20: no segment may span it
+    steps = torch.arange(num_steps).float().expand(num_envs, -1).T
+    obs = torch.stack([steps, torch.arange(num_envs).float().expand(num_steps, -1)], -1)  # (step, env)
+    pool = SegmentPool(1, length)
+    pool.add(obs, obs + 100, torch.ones(num_steps, num_envs), obs, ends, terminations)
+    seg_obs, seg_actions, seg_rewards, seg_states = pool.sample_segments(2000)
+    ended = seg_obs.isnan().all(-1)
+    assert torch.equal(ended, seg_actions.isnan().all(-1)) and not seg_obs[~ended].isnan().any()
+    assert (seg_rewards == (~ended).float()).all()  # the absorbing state earns 0
+    alive_steps = (~ended).sum(-1)
+    first, env = seg_obs[:, 0, 0], seg_obs[:, 0, 1]
+    falls = (env == 0) & (first <= 9) & (first > 9 - length + 1)
+    assert falls.any() and (alive_steps[falls] == 10 - first[falls]).all()  # alive up to the fall, step 9, included
+    assert (alive_steps[~falls] == length).all()
+    assert (ended[:, 1:] >= ended[:, :-1]).all()  # once ended, always ended
+    assert not ((env == 1) & (first <= 20) & (first > 20 - length + 1)).any()  # never across the time limit
+    last = seg_states[torch.arange(len(seg_states)), alive_steps - 1]
+    assert torch.equal(
+        seg_states[ended], last.unsqueeze(1).expand_as(seg_states)[ended]
+    )  # the clip holds its last frame
+
+
+def test_absorbing_state_earns_zero_and_comparisons_with_ended_segments_learn_the_offset():
+    """Equal-length segments cannot tell a reward from the reward plus a constant; a segment that ended early can:
+    with a teacher who prefers staying alive (+1 a step) the learned reward of living comes out positive, with one who
+    prefers ending (-1 a step) negative, and the unshifted normalisation keeps that sign for PPO."""
+    torch.manual_seed(0)
+    length, num_pairs = 10, 300
+    alive_steps = torch.randint(1, length + 1, (num_pairs, 2))
+    obs = torch.randn(num_pairs, 2, length, 3)
+    obs[torch.arange(length) >= alive_steps.unsqueeze(-1)] = math.nan
+    actions = torch.where(obs[..., :1].isnan(), math.nan, torch.zeros(num_pairs, 2, length, 1))
+    ensemble = RewardEnsemble(obs_dim=3, act_dim=1, ensemble_size=1, dropout=0.0)
+    assert (ensemble.member_rewards(obs, actions)[:, obs[..., 0].isnan()] == 0).all()
+    for sign in (1.0, -1.0):
+        ensemble = RewardEnsemble(obs_dim=3, act_dim=1, ensemble_size=1, dropout=0.0)
+        optimizer = torch.optim.Adam(ensemble.parameters(), lr=1e-2)
+        mu = oracle_label(sign * alive_steps.float())
+        for _ in range(300):
+            loss = preference_loss(ensemble.segment_returns(obs, actions), mu, label_noise=0.1).mean()
+            optimizer.zero_grad(), loss.backward(), optimizer.step()
+        rollout = torch.randn(500, 1, 3)
+        reward = ensemble.fit_normalization(rollout, torch.zeros(500, 1, 1), center=False)
+        assert reward.std().item() == pytest.approx(1.0, abs=1e-4)
+        assert (torch.sign(reward) == sign).float().mean() > 0.95
+
+
 def test_training_env_never_terminates_and_reports_the_standard_return():
     actions = np.random.default_rng(0).uniform(-1, 1, (1000, 3))
-    env = FixedHorizon(make_mujoco("Hopper-v5", fixed_horizon=True), fixed_horizon=True)
+    env = OracleReward(make_mujoco("Hopper-v5", fixed_horizon=True), fixed_horizon=True)
     env.reset(seed=3)
     fixed_return = 0.0
     for t, action in enumerate(actions):
@@ -166,23 +217,20 @@ def test_training_env_never_terminates_and_reports_the_standard_return():
     assert fixed_return < -500  # lying on the ground for most of the episode costs 1 per step, less what it crawls
 
 
-def test_fall_reset_restarts_a_fallen_hopper_without_a_done_and_penalises_the_fall():
-    actions = np.random.default_rng(0).uniform(-1, 1, (1000, 3))
-    env = FixedHorizon(make_mujoco("Hopper-v5", fixed_horizon=True), fixed_horizon=True, fall_reset=True)
+def test_by_default_the_learner_sees_the_standard_termination_and_the_oracles_reward():
+    env = OracleReward(make_mujoco("Hopper-v5", fixed_horizon=False), fixed_horizon=False, oracle_reward=True)
     env.reset(seed=3)
-    falls = 0
-    for t, action in enumerate(actions):
-        obs, reward, terminated, truncated, info = env.step(action)
-        fell = not env.unwrapped.is_healthy or reward < -900
-        if reward < -900:  # the fall: a whole episode's healthy bonus lost (999 x 1, less its own -1), then a reset
-            falls += 1
-            assert reward == pytest.approx(info["reward_forward"] - 1000)
-            assert obs[0] == pytest.approx(1.25, abs=0.01)  # standing again: the initial torso height
-        assert not fell or reward < -900  # never lying on the ground
-        assert not terminated
-        assert truncated == (t == 999)  # the fixed horizon counts on across resets
-    assert falls > 10  # a random Hopper falls every few dozen steps
-    assert info["standard_length"] < 200  # and the standard return is still the first life's
+    steps = 0
+    for action in np.random.default_rng(0).uniform(-1, 1, (1000, 3)):
+        _, reward, terminated, truncated, info = env.step(action)
+        steps += 1
+        healthy_term = 1.0 if env.unwrapped.is_healthy else -1.0  # unhealthy only on the step that ends the episode
+        assert reward == pytest.approx(info["reward_forward"] + healthy_term)
+        assert terminated == (not env.unwrapped.is_healthy)
+        if terminated or truncated:
+            break
+    assert terminated and steps < 200  # a random Hopper falls early, and the episode ends there
+    assert info["standard_length"] == steps
 
 
 @pytest.mark.parametrize(
