@@ -249,8 +249,8 @@ def check_args(args: Args) -> None:
 # ---------------------------------------------------------------------------------------------------------------
 # Environment
 # ---------------------------------------------------------------------------------------------------------------
-# What the oracle sees of the task: rl-teacher's reward terms (rl_teacher/envs.py, by one of
-# the paper's authors) without control costs, which a rater cannot see.
+# What the oracle sees of the task: rl-teacher's reward terms (rl_teacher/envs.py, by one of the paper's authors)
+# without control costs, which a rater cannot see.
 TEACHER_REWARD = {"Hopper": "reward_forward", "Walker2d": "reward_forward", "Ant": "reward_forward",
                   "HalfCheetah": "reward_forward", "Swimmer": "reward_forward", "Reacher": "reward_dist"}  # fmt: skip
 
@@ -1101,9 +1101,7 @@ if __name__ == "__main__":
                     )  # fmt: skip
                 # the offset is fixed only by segments that ended (absorbing state, reward 0); else centre (Sec. 2.2.3)
                 center = not db.obs.isnan().any()
-                rewards = reward_ensemble.fit_normalization(
-                    raw_obs, executed_actions, center
-                )  # the rollout, relabelled
+                rewards = reward_ensemble.fit_normalization(raw_obs, executed_actions, center)  # the rollout, relabelled
                 writer.add_scalar("reward/labels", len(db), global_step)
                 writer.add_scalar("reward/queries", num_asked, global_step)
                 writer.add_scalar("reward/train_loss", train_loss.mean().item(), global_step)

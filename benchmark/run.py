@@ -30,11 +30,8 @@ CONFIGS = {
     "pref1400": ["--num-labels", "1400"],
     "pref700": ["--num-labels", "700"],
     "pref350": ["--num-labels", "350"],
-    # diagnostic: the standard env's termination reaches the learner (leaks reward, see pitfalls; not the default)
-    "pref1400-term": ["--num-labels", "1400", "--fixed-horizon", "False"],
-    # the standard termination reaches the learner; an ended segment goes on in the absorbing state (reward 0)
-    "pref1400-absorbing": ["--num-labels", "1400", "--fixed-horizon", "False"],
-    "pref700-absorbing": ["--num-labels", "700", "--fixed-horizon", "False"],
+    # the paper's fixed-horizon episodes (App. A), not the default
+    "pref1400-fixed": ["--num-labels", "1400", "--fixed-horizon", "True"],
     # issue 6: query pickers at a small budget, where the choice of queries matters most
     "pref350-random": ["--num-labels", "350", "--query-selection", "random"],
     "pref350-disagreement": ["--num-labels", "350", "--query-selection", "disagreement"],
