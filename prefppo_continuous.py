@@ -1101,7 +1101,7 @@ if __name__ == "__main__":
                     )  # fmt: skip
                 # the offset is fixed only by segments that ended (absorbing state, reward 0); else centre (Sec. 2.2.3)
                 center = not db.obs.isnan().any()
-                rewards = reward_ensemble.fit_normalization(raw_obs, executed_actions, center)  # the rollout, relabelled
+                rewards = reward_ensemble.fit_normalization(raw_obs, executed_actions, center)  # rollout relabelled
                 writer.add_scalar("reward/labels", len(db), global_step)
                 writer.add_scalar("reward/queries", num_asked, global_step)
                 writer.add_scalar("reward/train_loss", train_loss.mean().item(), global_step)
