@@ -26,12 +26,12 @@ REPO = Path(__file__).resolve().parents[1]
 HERE = REPO / "benchmark"
 CONFIGS = {
     "env": ["--reward-source", "env"],
-    "env-fixed": ["--reward-source", "env", "--fixed-horizon", "True"],  # true reward, no termination: the paper's envs
+    "env-fixed": ["--reward-source", "env", "--fixed-horizon"],  # true reward, no termination: the paper's envs
     "pref1400": ["--num-labels", "1400"],
     "pref700": ["--num-labels", "700"],
     "pref350": ["--num-labels", "350"],
     # the paper's fixed-horizon episodes (App. A), not the default
-    "pref1400-fixed": ["--num-labels", "1400", "--fixed-horizon", "True"],
+    "pref1400-fixed": ["--num-labels", "1400", "--fixed-horizon"],
     # issue 6: query pickers at a small budget, where the choice of queries matters most
     "pref350-random": ["--num-labels", "350", "--query-selection", "random"],
     "pref350-disagreement": ["--num-labels", "350", "--query-selection", "disagreement"],
