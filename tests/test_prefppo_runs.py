@@ -23,10 +23,12 @@ TINY = ["--total-timesteps", "3072", "--num-steps", "512", "--num-minibatches", 
         "--eval-episodes", "1"]  # fmt: skip
 
 
-@pytest.mark.parametrize("env_id", ["Hopper-v5", "HalfCheetah-v5"])
-def test_preference_run_logs_and_saves(run_script, tmp_path, env_id):
+@pytest.mark.parametrize(
+    "env_id, flags", [("Hopper-v5", []), ("HalfCheetah-v5", []), ("Hopper-v5", ["--fixed-horizon"])]
+)
+def test_preference_run_logs_and_saves(run_script, tmp_path, env_id, flags):
     run_script("prefppo_continuous.py", "--env-id", env_id, *TINY, "--num-labels", "12", "--pretrain-epochs", "5",
-               "--save-model")  # fmt: skip
+               "--save-model", *flags)  # fmt: skip
     (run_dir,) = (tmp_path / "runs").iterdir()
     logged = scalars(run_dir)
     for tag in ["charts/episodic_return", "charts/training_return", "charts/learned_return", "charts/SPS",
@@ -46,6 +48,10 @@ def test_preference_run_logs_and_saves(run_script, tmp_path, env_id):
     assert db.obs.shape == (12, 2, segment_length, obs_dim)
     assert set(db.mu.tolist()) <= {0.0, 0.5, 1.0}
     assert torch.equal(db.mu, oracle_label(db.true_returns))  # stored with the returns they were judged by
+    ended = db.obs.isnan().all(-1)  # steps in the absorbing state, after a termination
+    assert torch.equal(ended, db.obs.isnan().any(-1))
+    # a random Hopper falls within most 60-step segments; HalfCheetah never ends early, nor does a fixed horizon
+    assert ended.any() == (env_id == "Hopper-v5" and not flags)
 
 
 @pytest.mark.parametrize("env_id", ["Hopper-v5", "HalfCheetah-v5"])
