@@ -386,6 +386,7 @@ class RewardEnsemble(nn.Module):
         """Summed, undiscounted reward of each segment per member (Eq. 1): (..., L, D) -> (K, ...)."""
         return self.member_rewards(seg_obs, seg_actions).sum(-1)
 
+    @torch.no_grad()
     def forward(self, obs, actions):
         """The reward given to PPO: members normalised on their own, averaged, normalised again (Sec. 2.2.3)."""
         return self.normalize(self.member_rewards(obs, actions))
@@ -1099,9 +1100,18 @@ if __name__ == "__main__":
                         reward_ensemble, reward_optimizer, db, l2_coef, num_updates, args.reward_batch_size,
                         args.label_noise, device, args.reward_loss == "regression",
                     )  # fmt: skip
-                # the offset is fixed only by segments that ended (absorbing state, reward 0); else centre (Sec. 2.2.3)
+                # The offset is fixed only by segments that ended (absorbing state, reward 0); until one has, centre on
+                # the rollout (Sec. 2.2.3). After, only scale, and on the labelled segments: a rollout's own std
+                # collapses when the policy repeats itself (a Hopper standing still), which would blow up r̂ of living.
                 center = not db.obs.isnan().any()
-                rewards = reward_ensemble.fit_normalization(raw_obs, executed_actions, center)  # rollout relabelled
+                if center:
+                    reward_ensemble.fit_normalization(raw_obs, executed_actions, center)
+                else:
+                    reference = torch.arange(0, len(db), max(1, len(db) // 256))  # 256 pairs over D's history
+                    seg_obs, seg_actions = db.obs[reference].to(device), db.actions[reference].to(device)
+                    alive = ~seg_obs.isnan().any(-1)
+                    reward_ensemble.fit_normalization(seg_obs[alive], seg_actions[alive], center)
+                rewards = reward_ensemble(raw_obs, executed_actions)  # the rollout, relabelled
                 writer.add_scalar("reward/labels", len(db), global_step)
                 writer.add_scalar("reward/queries", num_asked, global_step)
                 writer.add_scalar("reward/train_loss", train_loss.mean().item(), global_step)
