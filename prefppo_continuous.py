@@ -567,6 +567,21 @@ def train_reward_ensemble(
     return l2_coef, train_loss, val_loss, val_accuracy
 
 
+def learned_rewards(reward_ensemble, db, obs, actions):
+    """r̂ for PPO on a rollout, (T, E). Comparisons fix the reward's offset only through segments that ended
+    (absorbing state, reward 0): until D holds one, r̂ is centred and scaled on the rollout (Sec. 2.2.3). After, it is
+    only scaled, and on the labelled segments: a rollout's own std collapses when the policy repeats itself (a Hopper
+    standing still), which would blow up the reward of living."""
+    if not db.obs.isnan().any():
+        reward_ensemble.fit_normalization(obs, actions, center=True)
+    else:
+        reference = torch.arange(0, len(db), max(1, len(db) // 256))  # 256 pairs spread over D's history
+        seg_obs, seg_actions = db.obs[reference].to(obs.device), db.actions[reference].to(obs.device)
+        alive = ~seg_obs.isnan().any(-1)
+        reward_ensemble.fit_normalization(seg_obs[alive], seg_actions[alive], center=False)
+    return reward_ensemble(obs, actions)
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # Query picker
 # ---------------------------------------------------------------------------------------------------------------
@@ -1100,18 +1115,7 @@ if __name__ == "__main__":
                         reward_ensemble, reward_optimizer, db, l2_coef, num_updates, args.reward_batch_size,
                         args.label_noise, device, args.reward_loss == "regression",
                     )  # fmt: skip
-                # The offset is fixed only by segments that ended (absorbing state, reward 0); until one has, centre on
-                # the rollout (Sec. 2.2.3). After, only scale, and on the labelled segments: a rollout's own std
-                # collapses when the policy repeats itself (a Hopper standing still), which would blow up r̂ of living.
-                center = not db.obs.isnan().any()
-                if center:
-                    reward_ensemble.fit_normalization(raw_obs, executed_actions, center)
-                else:
-                    reference = torch.arange(0, len(db), max(1, len(db) // 256))  # 256 pairs over D's history
-                    seg_obs, seg_actions = db.obs[reference].to(device), db.actions[reference].to(device)
-                    alive = ~seg_obs.isnan().any(-1)
-                    reward_ensemble.fit_normalization(seg_obs[alive], seg_actions[alive], center)
-                rewards = reward_ensemble(raw_obs, executed_actions)  # the rollout, relabelled
+                rewards = learned_rewards(reward_ensemble, db, raw_obs, executed_actions)  # the rollout, relabelled
                 writer.add_scalar("reward/labels", len(db), global_step)
                 writer.add_scalar("reward/queries", num_asked, global_step)
                 writer.add_scalar("reward/train_loss", train_loss.mean().item(), global_step)

@@ -17,6 +17,7 @@ from prefppo_continuous import (
     adapt_l2,
     check_args,
     labels_wanted,
+    learned_rewards,
     make_mujoco,
     oracle_label,
     pick_queries,
@@ -184,6 +185,29 @@ def test_absorbing_state_earns_zero_and_comparisons_with_ended_segments_learn_th
         reward = ensemble.fit_normalization(rollout, torch.zeros(500, 1, 1), center=False)
         assert reward.std().item() == pytest.approx(1.0, abs=1e-4)
         assert (torch.sign(reward) == sign).float().mean() > 0.95
+
+
+def test_learned_rewards_centre_on_the_rollout_until_a_segment_ends_then_scale_on_the_labelled_segments(tmp_path):
+    torch.manual_seed(0)
+    ensemble = RewardEnsemble(obs_dim=3, act_dim=1, ensemble_size=3, dropout=0.0)
+    db = PreferenceDB(str(tmp_path / "labels.sqlite"), 5, 3, 1, 3)
+    seg_obs, seg_actions = torch.randn(40, 2, 5, 3), torch.zeros(40, 2, 5, 1)
+    db.add(seg_obs, seg_actions, torch.ones(40), torch.zeros(40, 2))
+    rollout, rollout_actions = torch.randn(100, 2, 3), torch.zeros(100, 2, 1)
+    reward = learned_rewards(ensemble, db, rollout, rollout_actions)
+    assert reward.mean().item() == pytest.approx(0.0, abs=1e-5) and reward.std().item() == pytest.approx(1.0, abs=1e-5)
+
+    ended = seg_obs.clone()
+    ended[:, 0, 3:] = math.nan  # the first segment of each pair ended after 3 steps
+    db.add(ended, torch.where(ended[..., :1].isnan(), math.nan, seg_actions), torch.ones(40), torch.zeros(40, 2))
+    standing = rollout[0, 0].expand(100, 2, 3)  # one state over and over: the rollout's std is 0
+    reward = learned_rewards(ensemble, db, standing, rollout_actions)
+    alive = ~db.obs.isnan().any(-1)  # by hand: each member / its std on D's steps, averaged, / that average's std
+    members = ensemble.member_rewards(db.obs[alive], db.actions[alive])
+    average = (members / members.std(1, keepdim=True)).mean(0)
+    state = ensemble.member_rewards(standing[:1, :1], rollout_actions[:1, :1]).flatten()
+    expected = (state / members.std(1)).mean() / average.std()
+    assert torch.allclose(reward, expected.expand(100, 2), rtol=1e-4)  # not centred, not blown up by the rollout
 
 
 def test_training_env_never_terminates_and_reports_the_standard_return():
