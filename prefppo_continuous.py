@@ -398,14 +398,19 @@ class RewardEnsemble(nn.Module):
     @torch.no_grad()
     def fit_normalization(self, obs, actions, center=True):
         """Sets every member, and their mean, to zero mean and unit std on the given steps; returns their reward.
-        Without `center` only the scale is set: once comparisons with ended segments have fixed the reward of living
-        against the absorbing state's 0, a shift would change which is better, ending the episode or going on."""
+        Without `center` only the scale is set, to a root mean square of 1: once comparisons with ended segments have
+        fixed the reward of living against the absorbing state's 0, a shift would change which is better, ending the
+        episode or going on; and a member that predicts a constant reward of living (std 0) must not blow up."""
         self.eval()
+
+        def scale(x, dim=-1):
+            return (x.std(dim) if center else x.pow(2).mean(dim).sqrt()).clamp_min(1e-8)
+
         members = self.member_rewards(obs, actions).flatten(1)
-        self.member_mean, self.member_std = members.mean(1) * center, members.std(1).clamp_min(1e-8)
+        self.member_mean, self.member_std = members.mean(1) * center, scale(members)
         self.reward_mean.zero_(), self.reward_std.fill_(1.0)
         reward = self.normalize(members)
-        self.reward_mean, self.reward_std = reward.mean() * center, reward.std().clamp_min(1e-8)
+        self.reward_mean, self.reward_std = reward.mean() * center, scale(reward)
         return ((reward - self.reward_mean) / self.reward_std).reshape(obs.shape[:-1])
 
     def l2_penalty(self):

@@ -183,7 +183,7 @@ def test_absorbing_state_earns_zero_and_comparisons_with_ended_segments_learn_th
             optimizer.zero_grad(), loss.backward(), optimizer.step()
         rollout = torch.randn(500, 1, 3)
         reward = ensemble.fit_normalization(rollout, torch.zeros(500, 1, 1), center=False)
-        assert reward.std().item() == pytest.approx(1.0, abs=1e-4)
+        assert reward.pow(2).mean().item() == pytest.approx(1.0, abs=1e-4)
         assert (torch.sign(reward) == sign).float().mean() > 0.95
 
 
@@ -202,12 +202,18 @@ def test_learned_rewards_centre_on_the_rollout_until_a_segment_ends_then_scale_o
     db.add(ended, torch.where(ended[..., :1].isnan(), math.nan, seg_actions), torch.ones(40), torch.zeros(40, 2))
     standing = rollout[0, 0].expand(100, 2, 3)  # one state over and over: the rollout's std is 0
     reward = learned_rewards(ensemble, db, standing, rollout_actions)
-    alive = ~db.obs.isnan().any(-1)  # by hand: each member / its std on D's steps, averaged, / that average's std
+    alive = ~db.obs.isnan().any(-1)  # by hand: each member / its root mean square on D's steps, averaged, / its RMS
     members = ensemble.member_rewards(db.obs[alive], db.actions[alive])
-    average = (members / members.std(1, keepdim=True)).mean(0)
+    rms = members.pow(2).mean(1).sqrt()
+    average = (members / rms.unsqueeze(1)).mean(0)
     state = ensemble.member_rewards(standing[:1, :1], rollout_actions[:1, :1]).flatten()
-    expected = (state / members.std(1)).mean() / average.std()
+    expected = (state / rms).mean() / average.pow(2).mean().sqrt()
     assert torch.allclose(reward, expected.expand(100, 2), rtol=1e-4)  # not centred, not blown up by the rollout
+    with torch.no_grad():  # a member that L2 has flattened to a constant reward of living: its std is 0
+        ensemble.net[-1].weight[2] = 0.0
+        ensemble.net[-1].bias[2] = 0.2
+    reward = learned_rewards(ensemble, db, rollout, rollout_actions)
+    assert reward.pow(2).mean().sqrt().item() < 3  # stays of order 1 (divided by its std, it would be 0.2 / 1e-8)
 
 
 def test_training_env_never_terminates_and_reports_the_standard_return():
