@@ -578,12 +578,11 @@ def learned_rewards(reward_ensemble, db, obs, actions):
     only scaled, and on the labelled segments: a rollout's own std collapses when the policy repeats itself (a Hopper
     standing still), which would blow up the reward of living."""
     if not db.obs.isnan().any():
-        reward_ensemble.fit_normalization(obs, actions, center=True)
-    else:
-        reference = torch.arange(0, len(db), max(1, len(db) // 256))  # 256 pairs spread over D's history
-        seg_obs, seg_actions = db.obs[reference].to(obs.device), db.actions[reference].to(obs.device)
-        alive = ~seg_obs.isnan().any(-1)
-        reward_ensemble.fit_normalization(seg_obs[alive], seg_actions[alive], center=False)
+        return reward_ensemble.fit_normalization(obs, actions, center=True)
+    reference = torch.arange(0, len(db), max(1, len(db) // 256))  # 256 pairs spread over D's history
+    seg_obs, seg_actions = db.obs[reference].to(obs.device), db.actions[reference].to(obs.device)
+    alive = ~seg_obs.isnan().any(-1)
+    reward_ensemble.fit_normalization(seg_obs[alive], seg_actions[alive], center=False)
     return reward_ensemble(obs, actions)
 
 
