@@ -84,6 +84,21 @@ def test_same_seed_same_run_on_cpu(run_script, tmp_path):
     assert weights[0]["labels"] == weights[1]["labels"]
 
 
+def test_frozen_reward_diagnostic_pays_ppo_the_checkpoint_reward(run_script, tmp_path):
+    """benchmark/frozen_reward.py: the same run up to what PPO is paid, which is a finished run's reward model."""
+    flags = ["--env-id", "HalfCheetah-v5", *TINY, "--num-labels", "10", "--pretrain-epochs", "3"]
+    run_script("prefppo_continuous.py", *flags, "--exp-name", "online")
+    (online_dir,) = (tmp_path / "runs").glob("*online*")
+    run_script("benchmark/frozen_reward.py", "--checkpoint", str(online_dir / "checkpoint.pt"), *flags,
+               "--exp-name", "frozen")  # fmt: skip
+    (frozen_dir,) = (tmp_path / "runs").glob("*frozen*")
+    online, frozen = scalars(online_dir), scalars(frozen_dir)
+    # the first RL rollout: same policy, same labels, same live reward model; PPO's reward is another model's
+    assert frozen["reward/val_accuracy"][0] == online["reward/val_accuracy"][0]
+    assert frozen["reward/true_reward_correlation"][0] != online["reward/true_reward_correlation"][0]
+    assert frozen["reward/labels"][-1] == 10
+
+
 def test_reward_model_learns_from_oracle_labels(tmp_path):
     """Oracle labels on random HalfCheetah rollouts: the ensemble reaches 85% accuracy on fresh pairs."""
     torch.manual_seed(0)
