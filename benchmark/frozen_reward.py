@@ -7,43 +7,46 @@ asked and the live ensemble still trained, so the run costs what a PrefPPO run c
         --env-id Hopper-v5 --seed 1 --exp-name frozen
 """
 
+import argparse
 import runpy
 import sys
 import tempfile
 from pathlib import Path
 
+import gymnasium as gym
 import torch
 
 SCRIPT = Path(__file__).resolve().parents[1] / "prefppo_continuous.py"
 RELABEL = "rewards = learned_rewards(reward_ensemble, db, raw_obs, executed_actions)  # the rollout, relabelled\n"
 
 if __name__ == "__main__":
-    args = sys.argv[1:]
-    where = args.index("--checkpoint") if "--checkpoint" in args else len(args)
-    checkpoint_path, args = args[where + 1 : where + 2], args[:where] + args[where + 2 :]
-    if not checkpoint_path or not Path(checkpoint_path[0]).is_file():
-        sys.exit("usage: python benchmark/frozen_reward.py --checkpoint runs/<run>/checkpoint.pt [prefppo arguments]")
-    checkpoint = torch.load(checkpoint_path[0], weights_only=False, map_location="cpu")
+    parser = argparse.ArgumentParser(add_help=False, usage=argparse.SUPPRESS)  # errors in one line; --help is prefppo's
+    parser.add_argument("--checkpoint", type=Path, required=True, help="a finished run's runs/<run>/checkpoint.pt")
+    options, args = parser.parse_known_args()  # the rest goes to prefppo_continuous.py
+    if not options.checkpoint.is_file():
+        parser.error(f"--checkpoint {options.checkpoint}: no such file; give a run's runs/<run>/checkpoint.pt")
     source = SCRIPT.read_text()
     if source.count(RELABEL) != 1:
         sys.exit(f"{SCRIPT.name} no longer relabels the rollout in one line; update RELABEL in {__file__}")
     indent = source[: source.index(RELABEL)].rsplit("\n", 1)[1]
-    frozen_line = "rewards = frozen_reward(RewardEnsemble, raw_obs, executed_actions)  # the diagnostic\n"
+    frozen_line = "rewards = frozen_reward(raw_obs, executed_actions)  # the diagnostic\n"
     source = source.replace(RELABEL, RELABEL + indent + frozen_line)
-    frozen = {}
 
-    def frozen_reward(reward_ensemble_class, obs, actions):
-        if not frozen:
-            size = checkpoint["args"]["ensemble_size"]
-            with torch.random.fork_rng():  # its throwaway initial weights must not shift the run's random stream
-                model = reward_ensemble_class(obs.shape[-1], actions.shape[-1], size, 0.0)
-            model.load_state_dict(checkpoint["reward_ensemble"])
-            frozen["model"] = model.to(obs.device).eval()
-        return frozen["model"](obs.float(), actions.float())
+    sys.path.insert(0, str(SCRIPT.parent))
+    from prefppo_continuous import RewardEnsemble
+
+    # built before the run seeds its generators, so its throwaway initial weights leave the run's random stream as it is
+    checkpoint = torch.load(options.checkpoint, weights_only=False, map_location="cpu")
+    probe = gym.make(checkpoint["args"]["env_id"])
+    obs_dim, act_dim = probe.observation_space.shape[0], probe.action_space.shape[0]
+    frozen = RewardEnsemble(obs_dim, act_dim, checkpoint["args"]["ensemble_size"], 0.0).eval()
+    frozen.load_state_dict(checkpoint["reward_ensemble"])
+
+    def frozen_reward(obs, actions):
+        return frozen.to(obs.device)(obs, actions)
 
     with tempfile.TemporaryDirectory() as folder:
         patched = Path(folder) / SCRIPT.name
         patched.write_text(source)
         sys.argv = [str(SCRIPT), *args]
-        sys.path.insert(0, str(SCRIPT.parent))  # the helpers it imports lazily (labeling.py)
         runpy.run_path(str(patched), init_globals={"frozen_reward": frozen_reward}, run_name="__main__")
