@@ -528,7 +528,10 @@ def train_reward_ensemble(
             ]
             sums += torch.stack([x.sum(1) for x in batch_sums])
     train_loss, val_loss, val_accuracy = (sums[i] / sums[i + 1].clamp_min(1) for i in (0, 2, 4))
-    l2_coef = torch.where(sums[3] > 0, adapt_l2(l2_coef, train_loss, val_loss), l2_coef)
+    # App. A's x1.1 step per epoch's worth of pairs: after a round of a few minibatches the loss ratio is too noisy
+    # for a full step, which random-walked L2 until it zeroed a member's weights for good (PrefPPO's Hopper runs)
+    factor = 1.1 ** min(1.0, num_updates * batch_size / len(db))
+    l2_coef = torch.where(sums[3] > 0, adapt_l2(l2_coef, train_loss, val_loss, factor), l2_coef)
     return l2_coef, train_loss, val_loss, val_accuracy
 
 

@@ -1,3 +1,4 @@
+import math
 import os
 import subprocess
 import sys
@@ -39,3 +40,14 @@ def assert_one_line_error(proc: subprocess.CompletedProcess, message: str):
     assert "Traceback" not in proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], proc.stderr
+
+
+def assert_l2_steps(train_round, l2, step: float, rounds: int = 5):
+    """Runs `train_round(l2) -> new l2` a few times: every member's L2 must move by 0 or by exactly `step` in units of
+    App. A's x1.1, and some member by `step` (a member whose loss ratio is in the band keeps its L2)."""
+    steps = []
+    for _ in range(rounds):
+        new = train_round(l2)
+        steps, l2 = steps + ((new / l2).log().abs() / math.log(1.1)).tolist(), new
+    assert all(s == pytest.approx(0, abs=1e-4) or s == pytest.approx(step, rel=1e-3) for s in steps), steps
+    assert max(steps) == pytest.approx(step, rel=1e-3), steps

@@ -10,7 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import REPO, assert_one_line_error, scalars
+from conftest import REPO, assert_l2_steps, assert_one_line_error, scalars
 
 from prefa2c_atari import (
     SCORE_ROWS,
@@ -25,6 +25,7 @@ from prefa2c_atari import (
     oracle_label,
     oracle_returns,
     stack_frames,
+    train_reward_ensemble,
 )
 
 GAMES = {"pong": "Pong", "breakout": "Breakout", "beam_rider": "BeamRider", "enduro": "Enduro",
@@ -208,6 +209,20 @@ def test_schedule_and_the_kept_labels(tmp_path):
     resumed = PreferenceDB(str(tmp_path / "preferences.sqlite"), 3000, 1, "pong", 3)
     assert resumed.sync() == 3300 and len(resumed) == 3000 and resumed.num_added == 3300
     assert resumed.true_returns[resumed.oldest_first(), 0].tolist() == list(range(300, 3300))
+
+
+def test_l2_takes_a_full_step_only_after_an_epoch_of_pairs(tmp_path):
+    torch.manual_seed(0)
+    db = PreferenceDB(str(tmp_path / "preferences.sqlite"), 3000, 1, "pong", 3)
+    frames = torch.randint(0, 256, (80, 2, 4, 84, 84), dtype=torch.uint8)
+    returns = frames[:, :, -1].float().mean((-1, -2))
+    db.add(frames, torch.zeros(80, 2, 1, dtype=torch.uint8), oracle_label(returns), returns)
+    ensemble = RewardEnsemble(ensemble_size=3, dropout=0.0)
+    optimizer, l2 = torch.optim.Adam(ensemble.parameters(), lr=3e-4), torch.full((3,), 1e-3)
+    for num_updates, step in [(1, 0.1), (10, 1.0)]:  # 8 of D's 80 pairs, then all of them
+        assert_l2_steps(
+            lambda l2, n=num_updates: train_reward_ensemble(ensemble, optimizer, db, l2, n, 8, 0.1, "cpu")[0], l2, step
+        )
 
 
 @pytest.mark.parametrize("game, penalised", [("Breakout", True), ("Pong", False)])

@@ -6,7 +6,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import assert_one_line_error
+from conftest import assert_l2_steps, assert_one_line_error
 
 from prefppo_continuous import (
     Args,
@@ -22,6 +22,7 @@ from prefppo_continuous import (
     oracle_label,
     pick_queries,
     preference_loss,
+    train_reward_ensemble,
 )
 
 
@@ -90,6 +91,19 @@ def test_adaptive_l2_moves_the_right_way():
     val = torch.tensor([2.0, 1.0, 1.3])  # overfitting, too regularised, in the band
     new = adapt_l2(l2, train, val)
     assert new[0] > 1e-3 and new[1] < 1e-3 and new[2] == pytest.approx(1e-3)
+
+
+def test_l2_takes_a_full_step_only_after_an_epoch_of_pairs(tmp_path):
+    torch.manual_seed(0)
+    db = PreferenceDB(str(tmp_path / "preferences.sqlite"), 5, 2, 1, 3)
+    obs, actions = torch.randn(640, 2, 5, 2), torch.randn(640, 2, 5, 1)
+    db.add(obs, actions, oracle_label(obs.sum((-1, -2))), obs.sum((-1, -2)))
+    ensemble = RewardEnsemble(obs_dim=2, act_dim=1, ensemble_size=3, dropout=0.0)
+    optimizer, l2 = torch.optim.Adam(ensemble.parameters(), lr=3e-4), torch.full((3,), 1e-3)
+    for num_updates, step in [(1, 0.1), (10, 1.0)]:  # 64 of D's 640 pairs, then all of them
+        assert_l2_steps(
+            lambda l2, n=num_updates: train_reward_ensemble(ensemble, optimizer, db, l2, n, 64, 0.1, "cpu")[0], l2, step
+        )
 
 
 def test_schedule_starts_at_a_quarter_and_spends_the_budget():
