@@ -1,10 +1,13 @@
-"""Diagnostic behind the README's "PPO on a frozen r̂": is PrefPPO's gap to PPO in learning the reward online, or in
-the reward itself? Runs prefppo_continuous.py unchanged except that from the first RL step on, PPO is paid the reward
-of a finished run's reward ensemble, loaded from its checkpoint and fixed, normalisation included. The teacher is still
-asked and the live ensemble still trained, so the run costs what a PrefPPO run costs; only what PPO is paid differs.
+"""Diagnostic behind the README's "PPO on a frozen r̂": is PrefPPO's gap to PPO in learning the reward online, in the
+reward itself, or in the rest of the run? Runs prefppo_continuous.py unchanged except that from the first RL step on,
+PPO is paid the reward of a finished run's reward ensemble, loaded from its checkpoint and fixed, normalisation
+included; or, with `--oracle`, the oracle's own per-step reward, the best any r̂ could do in this run. The teacher is
+still asked and the live ensemble still trained, so the run costs what a PrefPPO run costs; only what PPO is paid
+differs.
 
     python benchmark/frozen_reward.py --checkpoint benchmark/work/Hopper-v5__pref1400__1/runs/*/checkpoint.pt \\
         --env-id Hopper-v5 --seed 1 --exp-name frozen
+    python benchmark/frozen_reward.py --oracle --env-id Hopper-v5 --seed 1 --exp-name oracle-paid
 """
 
 import argparse
@@ -21,29 +24,33 @@ RELABEL = "rewards = learned_rewards(reward_ensemble, db, raw_obs, executed_acti
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(add_help=False, usage=argparse.SUPPRESS)  # errors in one line; --help is prefppo's
-    parser.add_argument("--checkpoint", type=Path, required=True, help="a finished run's runs/<run>/checkpoint.pt")
+    paid = parser.add_mutually_exclusive_group(required=True)
+    paid.add_argument("--checkpoint", type=Path, help="a finished run's runs/<run>/checkpoint.pt")
+    paid.add_argument("--oracle", action="store_true", help="pay PPO the oracle's reward, which the teacher judges by")
     options, args = parser.parse_known_args()  # the rest goes to prefppo_continuous.py
-    if not options.checkpoint.is_file():
+    if options.checkpoint and not options.checkpoint.is_file():
         parser.error(f"--checkpoint {options.checkpoint}: no such file; give a run's runs/<run>/checkpoint.pt")
     source = SCRIPT.read_text()
     if source.count(RELABEL) != 1:
         sys.exit(f"{SCRIPT.name} no longer relabels the rollout in one line; update RELABEL in {__file__}")
     indent = source[: source.index(RELABEL)].rsplit("\n", 1)[1]
-    frozen_line = "rewards = frozen_reward(raw_obs, executed_actions)  # the diagnostic\n"
-    source = source.replace(RELABEL, RELABEL + indent + frozen_line)
+    paid_line = "true_rewards.clone()" if options.oracle else "frozen_reward(raw_obs, executed_actions)"
+    source = source.replace(RELABEL, RELABEL + indent + f"rewards = {paid_line}  # the diagnostic\n")
 
     sys.path.insert(0, str(SCRIPT.parent))
     from prefppo_continuous import RewardEnsemble
 
-    # built before the run seeds its generators, so its throwaway initial weights leave the run's random stream as it is
-    checkpoint = torch.load(options.checkpoint, weights_only=False, map_location="cpu")
-    probe = gym.make(checkpoint["args"]["env_id"])
-    obs_dim, act_dim = probe.observation_space.shape[0], probe.action_space.shape[0]
-    frozen = RewardEnsemble(obs_dim, act_dim, checkpoint["args"]["ensemble_size"], 0.0).eval()
-    frozen.load_state_dict(checkpoint["reward_ensemble"])
+    frozen_reward = None
+    if options.checkpoint:
+        # built before the run seeds its generators: its throwaway initial weights leave the run's random stream as is
+        checkpoint = torch.load(options.checkpoint, weights_only=False, map_location="cpu")
+        probe = gym.make(checkpoint["args"]["env_id"])
+        obs_dim, act_dim = probe.observation_space.shape[0], probe.action_space.shape[0]
+        frozen = RewardEnsemble(obs_dim, act_dim, checkpoint["args"]["ensemble_size"], 0.0).eval()
+        frozen.load_state_dict(checkpoint["reward_ensemble"])
 
-    def frozen_reward(obs, actions):
-        return frozen.to(obs.device)(obs, actions)
+        def frozen_reward(obs, actions):
+            return frozen.to(obs.device)(obs, actions)
 
     with tempfile.TemporaryDirectory() as folder:
         patched = Path(folder) / SCRIPT.name

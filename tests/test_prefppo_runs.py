@@ -84,8 +84,8 @@ def test_same_seed_same_run_on_cpu(run_script, tmp_path):
     assert weights[0]["labels"] == weights[1]["labels"]
 
 
-def test_frozen_reward_diagnostic_pays_ppo_the_checkpoint_reward(run_script, tmp_path):
-    """benchmark/frozen_reward.py: the same run up to what PPO is paid, which is a finished run's reward model."""
+def test_frozen_reward_diagnostic_pays_ppo_the_checkpoint_reward_or_the_oracle(run_script, tmp_path):
+    """benchmark/frozen_reward.py: the same run up to what PPO is paid, a finished run's reward model or the oracle."""
     flags = ["--env-id", "HalfCheetah-v5", *TINY, "--num-labels", "10", "--pretrain-epochs", "3"]
     run_script("prefppo_continuous.py", *flags, "--exp-name", "online")
     (online_dir,) = (tmp_path / "runs").glob("*online*")
@@ -97,6 +97,11 @@ def test_frozen_reward_diagnostic_pays_ppo_the_checkpoint_reward(run_script, tmp
     assert frozen["reward/val_accuracy"][0] == online["reward/val_accuracy"][0]
     assert frozen["reward/true_reward_correlation"][0] != online["reward/true_reward_correlation"][0]
     assert frozen["reward/labels"][-1] == 10
+    # --oracle: PPO is paid the oracle's own reward, which the reward model is scored against
+    run_script("benchmark/frozen_reward.py", "--oracle", *flags, "--exp-name", "oracle-paid")
+    oracle_paid = scalars(next((tmp_path / "runs").glob("*oracle-paid*")))
+    assert oracle_paid["reward/val_accuracy"][0] == online["reward/val_accuracy"][0]
+    assert oracle_paid["reward/true_reward_correlation"][0] == pytest.approx(1.0)
 
 
 def test_reward_model_learns_from_oracle_labels(tmp_path):
