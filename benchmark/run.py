@@ -68,7 +68,7 @@ class Args:
     total_timesteps: int = 1_000_000
     """steps per run"""
     csv: Path = HERE / "results.csv"
-    """where the rows go"""
+    """where the rows go; the table (.md) and the plots (.png) are written next to it"""
     work: Path = HERE / "work"
     """one folder per run: its log and TensorBoard events"""
     plot_only: bool = False
@@ -186,8 +186,10 @@ def plot(args: Args):
             ax.set(title=env_id, xlabel="environment steps", ylabel=ylabel)
             ax.legend()
         fig.tight_layout()
-        fig.savefig(HERE / f"{env_id}.png", dpi=100)
-        print(f"wrote {HERE / f'{env_id}.png'}")
+        # next to the CSV: benchmark/<env>.png for the default one, <csv name>-<env>.png for another
+        path = args.csv.with_name(f"{env_id}.png" if args.csv.stem == "results" else f"{args.csv.stem}-{env_id}.png")
+        fig.savefig(path, dpi=100)
+        print(f"wrote {path}")
 
 
 def table(args: Args):
@@ -212,7 +214,7 @@ def table(args: Args):
                  f"{values['labels_used'].mean():.0f}", f"{values['reward_val_accuracy'].mean():.2f}",
                  f"{values['true_reward_correlation'].mean():.2f}"]  # fmt: skip
         lines.append("| " + " | ".join(str(c) for c in cells) + " |")
-    (HERE / "results.md").write_text("\n".join(lines) + "\n")
+    args.csv.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 
