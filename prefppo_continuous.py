@@ -96,7 +96,8 @@ class Args:
     reward_dropout: float = 0.0
     """dropout probability in the reward predictors; the paper uses dropout "in some domains" (Sec. 2.2.3): Atari"""
     reward_l2: float = 1e-3
-    """initial L2 coefficient, then adapted to keep validation loss in [1.1, 1.5] x training loss (0 turns L2 off)"""
+    """initial L2 coefficient, then adapted within 10x of it to keep validation loss in [1.1, 1.5] x training loss
+    (0 turns L2 off)"""
     label_noise: float = 0.1
     """assumed chance that the teacher answers uniformly at random: P' = (1 - noise) P + noise / 2 (0 turns it off)"""
     query_selection: Literal["disagreement", "random", "diverse"] = "disagreement"
@@ -429,10 +430,13 @@ def preference_loss(returns, mu, label_noise):
     return -(mu * log_p_first + (1 - mu) * log_p_second)
 
 
-def adapt_l2(l2_coef, train_loss, val_loss, factor=1.1):
-    """Raises L2 where validation loss exceeds 1.5x training loss, lowers it below 1.1x (App. A)."""
+def adapt_l2(l2_coef, train_loss, val_loss, factor=1.1, bounds=(0.0, math.inf)):
+    """Raises L2 where validation loss exceeds 1.5x training loss, lowers it below 1.1x (App. A), within `bounds`:
+    a member whose held-out pairs are harder than its training pairs never gets into the band, and unbounded, its L2
+    grew until it flattened the member to a constant for good (3 of PrefPPO's 72 Hopper members, up to 3,500x)."""
     ratio = val_loss / train_loss
-    return torch.where(ratio > 1.5, l2_coef * factor, torch.where(ratio < 1.1, l2_coef / factor, l2_coef))
+    adapted = torch.where(ratio > 1.5, l2_coef * factor, torch.where(ratio < 1.1, l2_coef / factor, l2_coef))
+    return adapted.clamp(*bounds)
 
 
 # float32 blobs: true_returns (2,), obs (2, L, obs_dim), actions (2, L, act_dim), anchor_returns (2,), NaN if unknown
@@ -532,8 +536,9 @@ class PreferenceDB:
 
 
 def train_reward_ensemble(
-    reward_ensemble, optimizer, db, l2_coef, num_updates, batch_size, label_noise, device, regression=False
-):
+    reward_ensemble, optimizer, db, l2_coef, num_updates, batch_size, label_noise, device, regression=False,
+    l2_bounds=(0.0, math.inf),
+):  # fmt: skip
     """Minibatches shared by all members in one pass. Each member weights a pair by its bootstrap count, so the
     pairs it holds out (count 0) give its validation loss and accuracy at no extra cost; then L2 adapts (App. A).
     `regression` fits the segments' true returns by mean squared error instead (Sec. 3.3, "target"). A segment of
@@ -569,9 +574,9 @@ def train_reward_ensemble(
             sums += torch.stack([x.sum(1) for x in batch_sums])
     train_loss, val_loss, val_accuracy = (sums[i] / sums[i + 1].clamp_min(1) for i in (0, 2, 4))
     # App. A's x1.1 step per epoch's worth of pairs: after a round of a few minibatches the loss ratio is too noisy
-    # for a full step, which random-walked L2 (1e-12 to 700 in 1M steps) until it zeroed a member's weights for good
+    # for a full step, which random-walked L2 over orders of magnitude within a run (PrefPPO's Hopper runs)
     factor = 1.1 ** min(1.0, num_updates * batch_size / len(db))
-    l2_coef = torch.where(sums[3] > 0, adapt_l2(l2_coef, train_loss, val_loss, factor), l2_coef)
+    l2_coef = torch.where(sums[3] > 0, adapt_l2(l2_coef, train_loss, val_loss, factor, l2_bounds), l2_coef)
     return l2_coef, train_loss, val_loss, val_accuracy
 
 
@@ -1121,6 +1126,7 @@ if __name__ == "__main__":
                     l2_coef, train_loss, val_loss, val_accuracy = train_reward_ensemble(
                         reward_ensemble, reward_optimizer, db, l2_coef, num_updates, args.reward_batch_size,
                         args.label_noise, device, args.reward_loss == "regression",
+                        l2_bounds=(args.reward_l2 / 10, 10 * args.reward_l2),
                     )  # fmt: skip
                 rewards = learned_rewards(reward_ensemble, db, raw_obs, executed_actions)  # the rollout, relabelled
                 writer.add_scalar("reward/labels", len(db), global_step)

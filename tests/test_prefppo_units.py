@@ -91,6 +91,9 @@ def test_adaptive_l2_moves_the_right_way():
     val = torch.tensor([2.0, 1.0, 1.3])  # overfitting, too regularised, in the band
     new = adapt_l2(l2, train, val)
     assert new[0] > 1e-3 and new[1] < 1e-3 and new[2] == pytest.approx(1e-3)
+    # within its bounds: a member stuck above the band stops at the top, one below it at the bottom
+    bounded = adapt_l2(torch.tensor([1e-2, 1e-4, 1e-3]), train, val, bounds=(1e-4, 1e-2))
+    assert bounded.tolist() == pytest.approx([1e-2, 1e-4, 1e-3])
 
 
 def test_l2_takes_a_full_step_only_after_an_epoch_of_pairs(tmp_path):
