@@ -1059,7 +1059,8 @@ if __name__ == "__main__":
 
         for step in range(args.num_steps):
             global_step += args.num_envs
-            obs_rms.update(next_raw_obs)
+            if rl_iteration > 0:  # the policy's input statistics, of the steps PPO learns from: the random-policy
+                obs_rms.update(next_raw_obs)  # phase's narrow, quickly-falling states would outweigh them long after
             next_obs = torch.tensor(normalize_obs(next_raw_obs, obs_rms), dtype=torch.float32, device=device)
             obs[step], raw_obs[step], dones[step] = next_obs, torch.tensor(next_raw_obs, device=device), next_done
             if sim_states.shape[-1]:  # what the human teacher's clips are drawn from

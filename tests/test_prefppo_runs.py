@@ -40,6 +40,11 @@ def test_preference_run_logs_and_saves(run_script, tmp_path, env_id, flags):
     assert logged["reward/labels"][0] == 3  # 25% before RL starts
     checkpoint = torch.load(next(run_dir.glob("*.cleanrl_model")), weights_only=False)
     assert "agent" in checkpoint and "reward_ensemble" in checkpoint
+    # the policy's observation statistics are of the RL steps alone, not of the random-policy phase before them
+    run_args = checkpoint["args"]
+    assert run_args["num_random_iterations"] >= 1
+    rl_steps = (run_args["num_iterations"] - run_args["num_random_iterations"]) * run_args["batch_size"]
+    assert checkpoint["obs_rms"]["count"] == pytest.approx(rl_steps, abs=1)
     segment_length = {"Hopper-v5": 60, "HalfCheetah-v5": 30}[env_id]
     env = gym.make(env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
