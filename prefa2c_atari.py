@@ -383,7 +383,7 @@ def preference_loss(returns, mu, label_noise):
 def adapt_l2(l2_coef, train_loss, val_loss, factor=1.1, bounds=(0.0, math.inf)):
     """Raises L2 where validation loss exceeds 1.5x training loss, lowers it below 1.1x (App. A), within `bounds`:
     a member whose held-out pairs are harder than its training pairs never gets into the band, and unbounded, its L2
-    grew until it flattened the member to a constant for good (3 of PrefPPO's 72 Hopper members, up to 3,500x)."""
+    grew until it flattened the member to a constant for good (3 of PrefPPO's 72 Hopper members; 0.001 to 3,500)."""
     ratio = val_loss / train_loss
     adapted = torch.where(ratio > 1.5, l2_coef * factor, torch.where(ratio < 1.1, l2_coef / factor, l2_coef))
     return adapted.clamp(*bounds)
