@@ -37,11 +37,11 @@ if __name__ == "__main__":
     paid_line = "true_rewards.clone()" if options.oracle else "frozen_reward(raw_obs, executed_actions)"
     source = source.replace(RELABEL, RELABEL + indent + f"rewards = {paid_line}  # the diagnostic\n")
 
-    sys.path.insert(0, str(SCRIPT.parent))
-    from prefppo_continuous import RewardEnsemble
-
     frozen_reward = None
     if options.checkpoint:
+        sys.path.insert(0, str(SCRIPT.parent))
+        from prefppo_continuous import RewardEnsemble
+
         # built before the run seeds its generators: its throwaway initial weights leave the run's random stream as is
         checkpoint = torch.load(options.checkpoint, weights_only=False, map_location="cpu")
         probe = gym.make(checkpoint["args"]["env_id"])
