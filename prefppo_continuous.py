@@ -96,8 +96,8 @@ class Args:
     reward_dropout: float = 0.0
     """dropout probability in the reward predictors; the paper uses dropout "in some domains" (Sec. 2.2.3): Atari"""
     reward_l2: float = 1e-3
-    """initial L2 coefficient, then adapted within 10x of it to keep validation loss in [1.1, 1.5] x training loss
-    (0 turns L2 off)"""
+    """initial L2 coefficient, then adapted within L2_RANGE times it to keep validation loss in [1.1, 1.5] x training
+    loss (0 turns L2 off)"""
     label_noise: float = 0.1
     """assumed chance that the teacher answers uniformly at random: P' = (1 - noise) P + noise / 2 (0 turns it off)"""
     query_selection: Literal["disagreement", "random", "diverse"] = "disagreement"
@@ -428,6 +428,11 @@ def preference_loss(returns, mu, label_noise):
     log_p_first = torch.logaddexp(log_keep + nn.functional.logsigmoid(logit), log_random)
     log_p_second = torch.logaddexp(log_keep + nn.functional.logsigmoid(-logit), log_random)
     return -(mu * log_p_first + (1 - mu) * log_p_second)
+
+
+# How far from --reward-l2 adaptive L2 may go. In PrefPPO's Hopper and HalfCheetah runs, healthy members' L2 went from
+# 1e-12 to 0.54 (HalfCheetah's mostly 0.03 to 0.4), that of the members it flattened for good to 14 and beyond.
+L2_RANGE = (0.1, 1000.0)
 
 
 def adapt_l2(l2_coef, train_loss, val_loss, factor=1.1, bounds=(0.0, math.inf)):
@@ -1127,7 +1132,7 @@ if __name__ == "__main__":
                     l2_coef, train_loss, val_loss, val_accuracy = train_reward_ensemble(
                         reward_ensemble, reward_optimizer, db, l2_coef, num_updates, args.reward_batch_size,
                         args.label_noise, device, args.reward_loss == "regression",
-                        l2_bounds=(args.reward_l2 / 10, 10 * args.reward_l2),
+                        l2_bounds=(L2_RANGE[0] * args.reward_l2, L2_RANGE[1] * args.reward_l2),
                     )  # fmt: skip
                 rewards = learned_rewards(reward_ensemble, db, raw_obs, executed_actions)  # the rollout, relabelled
                 writer.add_scalar("reward/labels", len(db), global_step)
