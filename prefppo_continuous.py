@@ -431,7 +431,7 @@ def preference_loss(returns, mu, label_noise):
 
 
 # How far from --reward-l2 adaptive L2 may go. In PrefPPO's Hopper and HalfCheetah runs, healthy members' L2 went from
-# 1e-12 to 0.54 (HalfCheetah's mostly 0.03 to 0.4), that of the members it flattened for good to 14 and beyond.
+# 1e-12 to 0.54 (HalfCheetah's mostly 0.03 to 0.4); members it flattened for good had reached 342 to 3,500.
 L2_RANGE = (0.1, 1000.0)
 
 

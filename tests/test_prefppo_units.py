@@ -96,10 +96,10 @@ def test_adaptive_l2_moves_the_right_way():
     bounded = adapt_l2(torch.tensor([1e-2, 1e-4, 1e-3]), train, val, bounds=(1e-4, 1e-2))
     assert bounded.tolist() == pytest.approx([1e-2, 1e-4, 1e-3])
     # the default range around --reward-l2 1e-3 lets a healthy member's L2 rise to HalfCheetah's 0.5, not to where
-    # it flattened Hopper members (14 and beyond)
+    # it flattened Hopper members (342 and beyond)
     default = tuple(f * Args.reward_l2 for f in L2_RANGE)
     assert adapt_l2(torch.tensor([0.5]), train[:1], val[:1], bounds=default).item() == pytest.approx(0.55)
-    assert adapt_l2(torch.tensor([14.0]), train[:1], val[:1], bounds=default).item() < 14.0
+    assert adapt_l2(torch.tensor([342.0]), train[:1], val[:1], bounds=default).item() < 342.0
 
 
 def test_l2_takes_a_full_step_only_after_an_epoch_of_pairs(tmp_path):
