@@ -796,6 +796,12 @@ if __name__ == "__main__":
     preferences = args.reward_source == "pref"
     run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = args.resume.rstrip("/") if args.resume else f"runs/{run_name}"
+    if not args.resume:
+        try:  # two runs in one folder would share, and mix, one preference database and one checkpoint
+            os.makedirs(run_dir)
+        except FileExistsError:
+            fail(f"{run_dir} exists: a run of the same --env-id, --exp-name and --seed started in the same second; "
+                 "give this one another --exp-name")  # fmt: skip
     run_name = os.path.basename(run_dir)
     if args.track:
         import wandb
