@@ -795,8 +795,10 @@ if __name__ == "__main__":
     check_args(args)
     preferences = args.reward_source == "pref"
     run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = args.resume.rstrip("/") if args.resume else f"runs/{run_name}"
-    if not args.resume:
+    if args.resume:
+        run_dir = args.resume.rstrip("/")
+    else:
+        run_dir = f"runs/{run_name}"
         try:  # two runs in one folder would share, and mix, one preference database and one checkpoint
             os.makedirs(run_dir)
         except FileExistsError:
@@ -866,6 +868,7 @@ if __name__ == "__main__":
         reward_ensemble = RewardEnsemble(args.ensemble_size, args.reward_dropout).to(device)
         reward_optimizer = optim.Adam(reward_ensemble.parameters(), lr=args.reward_learning_rate)
         l2_coef = torch.full((args.ensemble_size,), args.reward_l2, device=device)
+        l2_bounds = tuple(f * args.reward_l2 for f in L2_RANGE)
         train_loss = val_loss = val_accuracy = torch.full((args.ensemble_size,), math.nan)
         pool = SegmentPool(args.pool_size, args.num_envs, args.segment_length)
         end_penalty = oracle_end_penalty(args.env_id, args.episode_end_penalty)
@@ -1020,7 +1023,7 @@ if __name__ == "__main__":
                     l2_coef, train_loss, val_loss, val_accuracy = train_reward_ensemble(
                         reward_ensemble, reward_optimizer, db, l2_coef, num_updates, args.reward_batch_size,
                         args.label_noise, device, args.reward_loss == "regression",
-                        l2_bounds=(L2_RANGE[0] * args.reward_l2, L2_RANGE[1] * args.reward_l2),
+                        l2_bounds=l2_bounds,
                     )  # fmt: skip
                     if rl_iteration == 0 and (epoch % 10 == 0 or epoch == rounds):
                         print(f"reward pre-training: epoch {epoch}/{rounds}, val_accuracy={val_accuracy.mean():.3f}")

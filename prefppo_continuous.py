@@ -939,8 +939,10 @@ if __name__ == "__main__":
     preferences = args.reward_source == "pref"
     dataset = load_dataset(args.offline_dataset, args.env_id) if args.offline_dataset else None  # checked up front
     run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = args.resume.rstrip("/") if args.resume else f"runs/{run_name}"
-    if not args.resume:
+    if args.resume:
+        run_dir = args.resume.rstrip("/")
+    else:
+        run_dir = f"runs/{run_name}"
         try:  # two runs in one folder would share, and mix, one preference database and one checkpoint
             os.makedirs(run_dir)
         except FileExistsError:
@@ -988,6 +990,7 @@ if __name__ == "__main__":
         reward_ensemble = RewardEnsemble(obs_dim, act_dim, args.ensemble_size, args.reward_dropout).to(device)
         reward_optimizer = optim.Adam(reward_ensemble.parameters(), lr=args.reward_learning_rate)
         l2_coef = torch.full((args.ensemble_size,), args.reward_l2, device=device)
+        l2_bounds = tuple(f * args.reward_l2 for f in L2_RANGE)
         try:
             db_path = f"{run_dir}/preferences.sqlite"
             db = PreferenceDB(db_path, args.segment_length, obs_dim, act_dim, args.ensemble_size)
@@ -1138,7 +1141,7 @@ if __name__ == "__main__":
                     l2_coef, train_loss, val_loss, val_accuracy = train_reward_ensemble(
                         reward_ensemble, reward_optimizer, db, l2_coef, num_updates, args.reward_batch_size,
                         args.label_noise, device, args.reward_loss == "regression",
-                        l2_bounds=(L2_RANGE[0] * args.reward_l2, L2_RANGE[1] * args.reward_l2),
+                        l2_bounds=l2_bounds,
                     )  # fmt: skip
                 rewards = learned_rewards(reward_ensemble, db, raw_obs, executed_actions)  # the rollout, relabelled
                 writer.add_scalar("reward/labels", len(db), global_step)
