@@ -10,7 +10,6 @@ import torch
 from conftest import scalars
 
 from prefppo_continuous import (
-    PRETRAIN_L2_RANGE,
     Args,
     OracleReward,
     PreferenceDB,
@@ -77,7 +76,7 @@ def test_pre_training_keeps_l2_within_its_own_range(run_script, tmp_path):
     (run_dir,) = (tmp_path / "runs").iterdir()
     logged = scalars(run_dir)
     assert logged["reward/labels"][0] == 10  # the first logged values are those of pre-training
-    assert 5 * Args.reward_l2 < logged["reward/l2_coef"][0] <= PRETRAIN_L2_RANGE[1] * Args.reward_l2
+    assert 5 * Args.reward_l2 < logged["reward/l2_coef"][0] <= 10 * Args.reward_l2  # PRETRAIN_L2_RANGE, not L2_RANGE
 
 
 def test_every_ablation_flag_runs(run_script):
