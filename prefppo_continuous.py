@@ -96,8 +96,8 @@ class Args:
     reward_dropout: float = 0.0
     """dropout probability in the reward predictors; the paper uses dropout "in some domains" (Sec. 2.2.3): Atari"""
     reward_l2: float = 1e-3
-    """initial L2 coefficient, then adapted within L2_RANGE times it (PRETRAIN_L2_RANGE in pre-training) to keep
-    validation loss in [1.1, 1.5] x training loss (0 turns L2 off)"""
+    """initial L2 coefficient, then adapted within L2_RANGE times it to keep validation loss in [1.1, 1.5] x training
+    loss (0 turns L2 off)"""
     label_noise: float = 0.1
     """assumed chance that the teacher answers uniformly at random: P' = (1 - noise) P + noise / 2 (0 turns it off)"""
     query_selection: Literal["disagreement", "random", "diverse"] = "disagreement"
@@ -433,10 +433,6 @@ def preference_loss(returns, mu, label_noise):
 # How far from --reward-l2 adaptive L2 may go. In PrefPPO's Hopper and HalfCheetah runs, healthy members' L2 went from
 # 1e-12 to 0.54 (HalfCheetah's mostly 0.03 to 0.4); members it flattened for good had reached 342 to 3,500.
 L2_RANGE = (0.1, 1000.0)
-# Pre-training fits 200 epochs to the first few hundred labels, so validation loss runs far above training loss and L2
-# climbs by x1.1 an epoch: left to L2_RANGE it flattened the first reward (Hopper, 350 labels: the worst member's
-# correlation with the true reward 0.23 to 0.55, against 0.53 to 0.68 with this cap), and RL started on that.
-PRETRAIN_L2_RANGE = (0.1, 10.0)
 
 
 def adapt_l2(l2_coef, train_loss, val_loss, factor=1.1, bounds=(0.0, math.inf)):
@@ -995,7 +991,6 @@ if __name__ == "__main__":
         reward_optimizer = optim.Adam(reward_ensemble.parameters(), lr=args.reward_learning_rate)
         l2_coef = torch.full((args.ensemble_size,), args.reward_l2, device=device)
         l2_bounds = tuple(f * args.reward_l2 for f in L2_RANGE)
-        pretrain_l2_bounds = tuple(f * args.reward_l2 for f in PRETRAIN_L2_RANGE)
         try:
             db_path = f"{run_dir}/preferences.sqlite"
             db = PreferenceDB(db_path, args.segment_length, obs_dim, act_dim, args.ensemble_size)
@@ -1146,7 +1141,7 @@ if __name__ == "__main__":
                     l2_coef, train_loss, val_loss, val_accuracy = train_reward_ensemble(
                         reward_ensemble, reward_optimizer, db, l2_coef, num_updates, args.reward_batch_size,
                         args.label_noise, device, args.reward_loss == "regression",
-                        l2_bounds=pretrain_l2_bounds if iteration == pretrain_iteration else l2_bounds,
+                        l2_bounds=l2_bounds,
                     )  # fmt: skip
                 rewards = learned_rewards(reward_ensemble, db, raw_obs, executed_actions)  # the rollout, relabelled
                 writer.add_scalar("reward/labels", len(db), global_step)

@@ -10,7 +10,6 @@ import torch
 from conftest import scalars
 
 from prefppo_continuous import (
-    Args,
     OracleReward,
     PreferenceDB,
     RewardEnsemble,
@@ -68,15 +67,6 @@ def test_true_reward_baseline_run(run_script, tmp_path, env_id):
     assert "charts/episodic_return" in logged and "eval/episodic_return" in logged
     assert not any(tag.startswith("reward/") for tag in logged)
     assert "SPS=" in proc.stdout
-
-
-def test_pre_training_keeps_l2_within_its_own_range(run_script, tmp_path):
-    # 60 epochs over 10 labels overfit, so L2 rises all the way: to 0.11 in L2_RANGE, here to the top of its own range
-    run_script("prefppo_continuous.py", "--env-id", "Hopper-v5", *TINY, "--num-labels", "40", "--pretrain-epochs", "60")
-    (run_dir,) = (tmp_path / "runs").iterdir()
-    logged = scalars(run_dir)
-    assert logged["reward/labels"][0] == 10  # the first logged values are those of pre-training
-    assert 5 * Args.reward_l2 < logged["reward/l2_coef"][0] <= 10 * Args.reward_l2  # PRETRAIN_L2_RANGE, not L2_RANGE
 
 
 def test_every_ablation_flag_runs(run_script):
