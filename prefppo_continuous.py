@@ -625,7 +625,10 @@ class SegmentPool:
         lengths = (next_end - steps + 1).clamp_max(L)[valid]  # steps before the absorbing state
         starts = valid.nonzero()  # (m, 2): step, env
         columns = (raw_obs, actions, true_rewards, sim_states)
-        self.rollouts.append((*(x.cpu() for x in columns), torch.cat([starts, lengths[:, None]], 1).cpu()))
+        # copies: on the CPU, .cpu() would keep the rollout buffers themselves, which every rollout overwrites
+        self.rollouts.append(
+            (*(x.to("cpu", copy=True) for x in columns), torch.cat([starts, lengths[:, None]], 1).cpu())
+        )
 
     def typical_return(self) -> float:
         """The true return of a segment at the pool's mean reward per step: B-Pref's scale for the skip and equal

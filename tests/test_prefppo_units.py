@@ -159,6 +159,19 @@ def test_pool_segments_never_cross_an_episode_end():
     assert steps.max() <= num_steps - 1
 
 
+def test_pool_keeps_each_rollout_after_its_buffers_are_overwritten():
+    # the training loop fills the same (T, E, ...) buffers every rollout; the pool must hold what each one held
+    obs, rewards, states = torch.zeros(20, 1, 2), torch.zeros(20, 1), torch.zeros(20, 1, 2)
+    pool = SegmentPool(3, 5)
+    for rollout in range(3):
+        obs[:], rewards[:], states[:] = rollout, rollout, rollout
+        pool.add(obs, torch.full((20, 1, 1), float(rollout)), rewards, states, torch.zeros(20, 1))
+    seg_obs, seg_actions, seg_rewards, seg_states = pool.sample_segments(300)
+    assert set(seg_actions.unique().tolist()) == {0.0, 1.0, 2.0}  # segments from all three rollouts
+    assert torch.equal(seg_obs[..., :1], seg_actions)  # each step's observation with its own action
+    assert torch.equal(seg_rewards, seg_actions[..., 0]) and torch.equal(seg_states, seg_obs)
+
+
 def test_pool_segment_that_reaches_a_termination_goes_on_in_the_absorbing_state():
     num_steps, num_envs, length = 40, 2, 6
     ends, terminations = torch.zeros(num_steps, num_envs), torch.zeros(num_steps, num_envs)
