@@ -3,11 +3,13 @@ reward itself, or in the rest of the run? Runs prefppo_continuous.py unchanged e
 PPO is paid the reward of a finished run's reward ensemble, loaded from its checkpoint and fixed, normalisation
 included; or, with `--oracle`, the oracle's own per-step reward, the best any r̂ could do in this run. The teacher is
 still asked and the live ensemble still trained, so the run costs what a PrefPPO run costs; only what PPO is paid
-differs.
+differs. With `--random-phase-only`, nothing of preference learning is left but the random-policy phase before RL: no
+teacher, no reward model, and PPO paid the env's own reward, as `--reward-source env` pays it.
 
     python benchmark/frozen_reward.py --checkpoint benchmark/work/Hopper-v5__pref1400__1/runs/*/checkpoint.pt \\
         --env-id Hopper-v5 --seed 1 --exp-name frozen
     python benchmark/frozen_reward.py --oracle --env-id Hopper-v5 --seed 1 --exp-name oracle-paid
+    python benchmark/frozen_reward.py --random-phase-only --env-id Hopper-v5 --seed 1 --exp-name randphase
 """
 
 import argparse
@@ -21,20 +23,30 @@ import torch
 
 SCRIPT = Path(__file__).resolve().parents[1] / "prefppo_continuous.py"
 RELABEL = "rewards = learned_rewards(reward_ensemble, db, raw_obs, executed_actions)  # the rollout, relabelled\n"
+# what --random-phase-only takes out: the teacher, and with it every label and reward-model update; the oracle's reward
+ASK = "num_asked += ask_teacher(args, reward_ensemble, db, pool, num_new, device, human=teacher)"
+ENVS = "make_env(args.env_id, i, args.capture_video, run_name, args.fixed_horizon, preferences)"
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(add_help=False, usage=argparse.SUPPRESS)  # errors in one line; --help is prefppo's
     paid = parser.add_mutually_exclusive_group(required=True)
     paid.add_argument("--checkpoint", type=Path, help="a finished run's runs/<run>/checkpoint.pt")
     paid.add_argument("--oracle", action="store_true", help="pay PPO the oracle's reward, which the teacher judges by")
+    paid.add_argument(
+        "--random-phase-only", action="store_true", help="no teacher, no reward model: PPO on the env's own reward"
+    )
     options, args = parser.parse_known_args()  # the rest goes to prefppo_continuous.py
     if options.checkpoint and not options.checkpoint.is_file():
         parser.error(f"--checkpoint {options.checkpoint}: no such file; give a run's runs/<run>/checkpoint.pt")
     source = SCRIPT.read_text()
-    if source.count(RELABEL) != 1:
-        sys.exit(f"{SCRIPT.name} no longer relabels the rollout in one line; update RELABEL in {__file__}")
+    for name, line in {"RELABEL": RELABEL, "ASK": ASK, "ENVS": ENVS}.items():
+        if source.count(line) != 1:
+            sys.exit(f"{SCRIPT.name} no longer has this line once: {line.strip()!r}; update {name} in {__file__}")
     indent = source[: source.index(RELABEL)].rsplit("\n", 1)[1]
-    paid_line = "true_rewards.clone()" if options.oracle else "frozen_reward(raw_obs, executed_actions)"
+    if options.random_phase_only:
+        source = source.replace(ASK, "pass  # the diagnostic: no teacher")
+        source = source.replace(ENVS, ENVS.replace("preferences)", "False)"))  # the env's own reward, not the oracle's
+    paid_line = "frozen_reward(raw_obs, executed_actions)" if options.checkpoint else "true_rewards.clone()"
     source = source.replace(RELABEL, RELABEL + indent + f"rewards = {paid_line}  # the diagnostic\n")
 
     frozen_reward = None

@@ -109,6 +109,19 @@ def test_frozen_reward_diagnostic_pays_ppo_the_checkpoint_reward_or_the_oracle(r
     assert oracle_paid["reward/true_reward_correlation"][0] == pytest.approx(1.0)
 
 
+def test_random_phase_only_diagnostic_is_ppo_on_the_env_reward_after_the_random_policy_phase(run_script, tmp_path):
+    """benchmark/frozen_reward.py --random-phase-only: the random-policy rollout, then PPO on Hopper's own reward,
+    with no label asked: the training episodes earn what the standard env pays (the oracle's reward would not)."""
+    flags = ["--env-id", "Hopper-v5", *TINY, "--num-labels", "10", "--exp-name", "randphase"]
+    run_script("benchmark/frozen_reward.py", "--random-phase-only", *flags)
+    logged = scalars(next((tmp_path / "runs").glob("*randphase*")))
+    assert logged["reward/labels"] == [0.0] * 6 and logged["reward/queries"] == [0.0] * 6
+    assert len(logged["charts/learning_rate"]) == 5  # 6 rollouts of 512 steps, the first of the random policy
+    assert logged["reward/true_reward_correlation"] == pytest.approx([1.0] * 5)
+    assert len(logged["charts/training_return"]) > 10
+    assert logged["charts/training_return"] == pytest.approx(logged["charts/episodic_return"])
+
+
 def test_reward_model_learns_from_oracle_labels(tmp_path):
     """Oracle labels on random HalfCheetah rollouts: the ensemble reaches 85% accuracy on fresh pairs."""
     torch.manual_seed(0)
