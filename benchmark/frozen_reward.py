@@ -23,7 +23,8 @@ import torch
 
 SCRIPT = Path(__file__).resolve().parents[1] / "prefppo_continuous.py"
 RELABEL = "rewards = learned_rewards(reward_ensemble, db, raw_obs, executed_actions)  # the rollout, relabelled\n"
-# what --random-phase-only takes out: the teacher, and with it every label and reward-model update; the oracle's reward
+# what --random-phase-only takes out: ASK, the teacher, and with it every label and reward-model update; and in ENVS
+# the `preferences` that makes the env pay the oracle's reward instead of its own
 ASK = "num_asked += ask_teacher(args, reward_ensemble, db, pool, num_new, device, human=teacher)"
 ENVS = "make_env(args.env_id, i, args.capture_video, run_name, args.fixed_horizon, preferences)"
 
