@@ -1,5 +1,6 @@
-"""Runs a grid of prefppo_continuous.py jobs side by side (one thread each), writes one CSV row per finished run and a
-plot of true return vs steps per configuration (mean and min-max over seeds).
+"""Runs a grid of prefppo_continuous.py jobs side by side (one thread each), writes one CSV row per finished run, a
+plot of true return vs steps per configuration (mean and min-max over seeds) and a table of each configuration's ratio
+to PPO on the true reward, with a bootstrap interval over seeds.
 
     python benchmark/run.py --envs Hopper-v5 HalfCheetah-v5 --configs env pref1400 pref700 --seeds 1 2 3 --jobs 2
     python benchmark/run.py --plot-only            # redraw the plots from the CSV and the runs' TensorBoard logs
@@ -20,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import tyro
+from scipy.stats import bootstrap
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 REPO = Path(__file__).resolve().parents[1]
@@ -193,23 +195,33 @@ def plot(args: Args):
 
 
 def table(args: Args):
-    """Markdown table of the CSV: mean ± std over seeds, and each configuration's ratio to `env` (PPO, true reward)."""
+    """Markdown table of the CSV: mean ± std over seeds, and each configuration's ratio to `env` (PPO, true reward)
+    with a 95% percentile-bootstrap interval, seeds resampled within each of the two configurations."""
     rows = read_rows(args.csv)
     groups = {}
     for r in rows:
         groups.setdefault((r["env_id"], r["config"]), []).append(r)
 
-    def mean(env_id, config, key):
-        return np.mean([float(r[key]) for r in groups.get((env_id, config), [])] or [np.nan])
+    def returns(env_id, config):
+        return np.array([float(r["final_return_last10"]) for r in groups.get((env_id, config), [])])
 
-    header = ["env", "config", "seeds", "return, last 10 episodes", "ratio to PPO", "eval return (10 ep.)",
-              "training return, last 10", "SPS", "labels", "val. accuracy", "reward corr."]  # fmt: skip
+    def ratio_interval(ret, ppo):
+        if len(ret) < 2 or len(ppo) < 2:
+            return "–"
+        ratio = bootstrap((ret, ppo), lambda a, b, axis: a.mean(axis) / b.mean(axis), method="percentile",
+                          n_resamples=10_000, rng=np.random.default_rng(0)).confidence_interval  # fmt: skip
+        return f"{ratio.low:.2f}–{ratio.high:.2f}"
+
+    header = ["env", "config", "seeds", "return, last 10 episodes", "ratio to PPO", "its 95% interval",
+              "eval return (10 ep.)", "training return, last 10", "SPS", "labels", "val. accuracy",
+              "reward corr."]  # fmt: skip
     lines = ["| " + " | ".join(header) + " |", "|---" * len(header) + "|"]
     for (env_id, config), group in sorted(groups.items()):
         values = {k: np.array([float(r[k]) for r in group]) for k in FIELDS[4:13]}
-        ret, ev = values["final_return_last10"], values["eval_return_mean"]
+        ret, ev, ppo = values["final_return_last10"], values["eval_return_mean"], returns(env_id, "env")
         cells = [env_id, config, len(group), f"{ret.mean():.0f} ± {ret.std():.0f}",
-                 f"{ret.mean() / mean(env_id, 'env', 'final_return_last10'):.2f}", f"{ev.mean():.0f} ± {ev.std():.0f}",
+                 f"{ret.mean() / (ppo.mean() if len(ppo) else np.nan):.2f}",
+                 "–" if config == "env" else ratio_interval(ret, ppo), f"{ev.mean():.0f} ± {ev.std():.0f}",
                  f"{values['training_return_last10'].mean():.0f}", f"{values['sps'].mean():.0f}",
                  f"{values['labels_used'].mean():.0f}", f"{values['reward_val_accuracy'].mean():.2f}",
                  f"{values['true_reward_correlation'].mean():.2f}"]  # fmt: skip

@@ -1,0 +1,39 @@
+"""benchmark/run.py's table: the ratio of means to PPO and its bootstrap interval, against hand computations."""
+
+import csv
+import importlib.util
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def load_runner():
+    spec = importlib.util.spec_from_file_location("benchmark_run", REPO / "benchmark" / "run.py")
+    runner = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(runner)
+    return runner
+
+
+def test_table_gives_the_ratio_to_ppo_and_its_bootstrap_interval(tmp_path):
+    runner = load_runner()
+    returns = {("env", 1): 100, ("env", 2): 100, ("pref1400", 1): 50, ("pref1400", 2): 150, ("pref700", 1): 90}
+    path = tmp_path / "results.csv"
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=runner.FIELDS)
+        writer.writeheader()
+        for (config, seed), value in returns.items():
+            row = dict.fromkeys(runner.FIELDS, 0) | {"env_id": "Hopper-v5", "config": config, "seed": seed}
+            writer.writerow(row | {"final_return_last10": value, "command": "python prefppo_continuous.py"})
+    runner.table(runner.Args(csv=path))
+    lines = path.with_suffix(".md").read_text().splitlines()
+    header = [c.strip() for c in lines[0].strip("|").split("|")]
+    rows = {
+        r[1]: dict(zip(header, r, strict=True))
+        for r in ([c.strip() for c in x.strip("|").split("|")] for x in lines[2:])
+    }
+    # resampled means of (50, 150) are 50, 100, 150 with chances 1/4, 1/2, 1/4; PPO's are always 100
+    assert rows["pref1400"]["ratio to PPO"] == "1.00"
+    assert rows["pref1400"]["its 95% interval"] == "0.50–1.50"
+    assert rows["pref700"]["ratio to PPO"] == "0.90"
+    assert rows["pref700"]["its 95% interval"] == "–"  # one seed: no interval
+    assert rows["env"]["its 95% interval"] == "–"
