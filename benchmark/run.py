@@ -34,7 +34,8 @@ CONFIGS = {
     "pref350": ["--num-labels", "350"],
     # the paper's fixed-horizon episodes (App. A), not the default
     "pref1400-fixed": ["--num-labels", "1400", "--fixed-horizon"],
-    # the paper's label schedule as it is relative to its 1e7-step MuJoCo runs: T0 = 2e6 is 0.2 of the run
+    # T0 = 2e5 is 0.2 of the default 1M-step run, as App. A.1's 2e6 is of its 1e7-step MuJoCo runs (not scaled with
+    # --total-timesteps)
     "pref1400-horizon0.2": ["--num-labels", "1400", "--label-schedule-horizon", "2e5"],
     "pref700-horizon0.2": ["--num-labels", "700", "--label-schedule-horizon", "2e5"],
     # issue 6: query pickers at a small budget, where the choice of queries matters most
