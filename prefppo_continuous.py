@@ -109,6 +109,9 @@ class Args:
     """with `diverse`: the top-variance pairs kept per query asked, from which k-center picks (B-Pref: half of them)"""
     initial_label_fraction: float = 0.25
     """share of the budget labelled on rollouts of the randomly initialised policy, before RL starts"""
+    initial_label_rounds: int = 4
+    """rounds in which the initial labels are asked, each picked by the ensemble fitted to the rounds before (1: all
+    at once, picked by the untrained ensemble)"""
     label_schedule_horizon: float = 2e6
     """T0 of the label rate, proportional to T0 / (T + T0) at RL step T"""
     pretrain_epochs: int = 200
@@ -222,6 +225,8 @@ def check_args(args: Args) -> None:
         fail("--teacher human needs clips, drawn from simulator states that an --offline-dataset does not hold")
     if not 0 < args.initial_label_fraction <= 1:
         fail(f"--initial-label-fraction must be in (0, 1] (1: all labels before RL), got {args.initial_label_fraction}")
+    if args.initial_label_rounds < 1:
+        fail(f"--initial-label-rounds must be at least 1, got {args.initial_label_rounds}")
     if args.query_selection == "diverse" and not 1 <= args.diverse_multiplier <= args.candidate_multiplier:
         fail(
             f"--diverse-multiplier {args.diverse_multiplier} must be between 1 and --candidate-multiplier "
@@ -1110,42 +1115,53 @@ if __name__ == "__main__":
         # PREFERENCES: ask the teacher for the labels the schedule wants now, refit the reward, relabel the rollout
         if preferences:
             pool.add(raw_obs, executed_actions, true_rewards, sim_states, episode_ends, terminations)
-            if dataset is not None and iteration == pretrain_iteration:  # the initial labels, from the dataset
-                initial = labels_wanted(
-                    0, rl_total_steps, args.num_labels, args.initial_label_fraction, args.label_schedule_horizon
+            # The initial labels come in rounds, each picked by the ensemble fitted to the rounds before: a random
+            # policy's Hopper segments nearly all fall, and pairs picked by the untrained ensemble were decided by which
+            # stayed up longer (84-91%), which says little about moving forward; a fitted ensemble disputes the rest.
+            pretraining = iteration == pretrain_iteration
+            num_rounds = args.initial_label_rounds if pretraining else 1
+            initial = labels_wanted(
+                0, rl_total_steps, args.num_labels, args.initial_label_fraction, args.label_schedule_horizon
+            )
+            for round_index in range(1, num_rounds + 1) if rl_iteration >= 0 else []:
+                round_share = math.ceil(initial * round_index / num_rounds)  # the initial labels by this round's end
+                if dataset is not None and pretraining:  # the initial labels, from the dataset
+                    num_new = round_share - math.ceil(initial * (round_index - 1) / num_rounds)
+                    num_asked += ask_teacher(args, reward_ensemble, db, offline_pool, num_new, device, anchor_pool)
+                last_print = 0.0
+                while True:
+                    wanted = labels_wanted(
+                        rl_iteration * args.batch_size, rl_total_steps, args.num_labels, args.initial_label_fraction,
+                        args.label_schedule_horizon,
+                    )  # fmt: skip
+                    wanted = min(wanted, round_share) if round_index < num_rounds else wanted
+                    db.sync()  # the human's answers since the last rollout, from disk
+                    if args.teacher == "human":  # a few queries waiting at most: the rater gets fresh ones, no backlog
+                        num_new = min(wanted - len(db), teacher.max_waiting) - teacher.waiting()
+                    else:
+                        num_new = wanted - num_asked
+                    if num_new > 0:
+                        num_asked += ask_teacher(args, reward_ensemble, db, pool, num_new, device, human=teacher)
+                    if args.teacher != "human" or not pretraining or len(db) >= wanted:
+                        break
+                    # the initial labels are the reward model's first training set: RL waits for them (App. A.1)
+                    teacher.status.update(labels=len(db), wanted=initial, message="RL waits for the initial labels.")
+                    if time.time() - last_print > 30:
+                        print(f"waiting for the initial labels before RL starts: {len(db)}/{initial}, at {teacher.url}")
+                        last_print = time.time()
+                    time.sleep(0.5)
+                # pre-training before RL: epochs over the initial labels (App. A.1); later a few updates per rollout
+                epochs = args.pretrain_epochs if round_index == num_rounds else args.pretrain_epochs // num_rounds
+                updates = (
+                    [math.ceil(len(db) / args.reward_batch_size)] * epochs if pretraining else [args.reward_updates]
                 )
-                num_asked += ask_teacher(args, reward_ensemble, db, offline_pool, initial, device, anchor_pool)
-            last_print = 0.0
-            while rl_iteration >= 0:
-                wanted = labels_wanted(
-                    rl_iteration * args.batch_size, rl_total_steps, args.num_labels, args.initial_label_fraction,
-                    args.label_schedule_horizon,
-                )  # fmt: skip
-                db.sync()  # the human's answers since the last rollout, from disk
-                if args.teacher == "human":  # a few queries waiting at most: the rater gets fresh ones, not a backlog
-                    num_new = min(wanted - len(db), teacher.max_waiting) - teacher.waiting()
-                else:
-                    num_new = wanted - num_asked
-                if num_new > 0:
-                    num_asked += ask_teacher(args, reward_ensemble, db, pool, num_new, device, human=teacher)
-                if args.teacher != "human" or iteration != pretrain_iteration or len(db) >= wanted:
-                    break
-                # the initial labels are the reward model's first training set: RL waits for them (App. A.1)
-                teacher.status.update(labels=len(db), wanted=wanted, message="RL waits for the initial labels.")
-                if time.time() - last_print > 30:
-                    print(f"waiting for the initial labels before RL starts: {len(db)}/{wanted}, at {teacher.url}")
-                    last_print = time.time()
-                time.sleep(0.5)
-            if rl_iteration >= 0:
-                # pre-training before RL: epochs over the initial labels; later a few updates per rollout
-                rounds = [math.ceil(len(db) / args.reward_batch_size)] * args.pretrain_epochs
-                rounds = rounds if iteration == pretrain_iteration else [args.reward_updates]
-                for num_updates in rounds if len(db) else []:  # a skipping teacher may have left D empty
+                for num_updates in updates if len(db) else []:  # a skipping teacher may have left D empty
                     l2_coef, train_loss, val_loss, val_accuracy = train_reward_ensemble(
                         reward_ensemble, reward_optimizer, db, l2_coef, num_updates, args.reward_batch_size,
                         args.label_noise, device, args.reward_loss == "regression",
                         l2_bounds=l2_bounds,
                     )  # fmt: skip
+            if rl_iteration >= 0:
                 rewards = learned_rewards(reward_ensemble, db, raw_obs, executed_actions)  # the rollout, relabelled
                 writer.add_scalar("reward/labels", len(db), global_step)
                 writer.add_scalar("reward/queries", num_asked, global_step)
