@@ -236,10 +236,30 @@ def test_sec_3_3_ablations_run(run_script, tmp_path):
     assert len(logged["reward/labels"]) == 6  # the last random-policy rollout and 5 RL rollouts
 
 
+def test_initial_labels_in_rounds_ask_fewer_pairs_that_survival_alone_decides(run_script, tmp_path):
+    """A random Hopper falls within nearly every 60-step segment, so the pairs the untrained ensemble picks are decided
+    by which segment stays up longer; later rounds, picked by the ensemble fitted to the rounds before, ask pairs that
+    survival does not decide (measured: 83 of 90 pairs after the first 30 with one round, 51 of 87 with four)."""
+    flags = ["--env-id", "Hopper-v5", "--num-labels", "120", "--initial-label-fraction", "1", "--pretrain-epochs",
+             "60", "--total-timesteps", "18432", "--update-epochs", "1", "--eval-episodes", "0"]  # fmt: skip
+    decided_by_survival = {}
+    for rounds in [1, 4]:
+        run_script(
+            "prefppo_continuous.py", *flags, "--initial-label-rounds", str(rounds), "--exp-name", f"rounds{rounds}"
+        )
+        db = stored_preferences(next((tmp_path / "runs").glob(f"*__rounds{rounds}__*")))
+        assert len(db) == 120
+        alive = (~db.obs.isnan().any(-1)).sum(-1)[30:]  # steps before the fall, after the first round's 30 pairs
+        longer_wins = (alive[:, 0] > alive[:, 1]).float() == db.mu[30:]
+        decided_by_survival[rounds] = longer_wins[alive[:, 0] != alive[:, 1]].float().mean().item()
+    assert decided_by_survival[1] > 0.85 and decided_by_survival[4] < decided_by_survival[1] - 0.15, decided_by_survival
+
+
 @pytest.mark.parametrize(
     "flags, message",
     [
         (["--initial-label-fraction", "0"], "--initial-label-fraction"),
+        (["--initial-label-rounds", "0"], "--initial-label-rounds"),
         (["--reward-loss", "regression", "--teacher", "stoc"], "only the oracle"),
         (["--query-selection", "diverse", "--diverse-multiplier", "20"], "--diverse-multiplier"),
     ],
