@@ -109,9 +109,9 @@ class Args:
     """with `diverse`: the top-variance pairs kept per query asked, from which k-center picks (B-Pref: half of them)"""
     initial_label_fraction: float = 0.25
     """share of the budget labelled on rollouts of the randomly initialised policy, before RL starts"""
-    initial_label_rounds: int = 4
+    initial_label_rounds: int = 1
     """rounds in which the initial labels are asked, each picked by the ensemble fitted to the rounds before (1: all
-    at once, picked by the untrained ensemble)"""
+    at once, by the untrained ensemble, as in the paper; 4 was tried, see the README)"""
     label_schedule_horizon: float = 2e6
     """T0 of the label rate, proportional to T0 / (T + T0) at RL step T"""
     pretrain_epochs: int = 200
@@ -1115,9 +1115,9 @@ if __name__ == "__main__":
         # PREFERENCES: ask the teacher for the labels the schedule wants now, refit the reward, relabel the rollout
         if preferences:
             pool.add(raw_obs, executed_actions, true_rewards, sim_states, episode_ends, terminations)
-            # The initial labels come in rounds, each picked by the ensemble fitted to the rounds before: a random
-            # policy's Hopper segments nearly all fall, and pairs picked by the untrained ensemble were decided by which
-            # stayed up longer (84-91%), which says little about moving forward; a fitted ensemble disputes the rest.
+            # With --initial-label-rounds > 1 the initial labels come in rounds, each picked by the ensemble fitted to
+            # the rounds before: on Hopper, pairs picked by the untrained ensemble are mostly decided by which segment
+            # stays up longer, and say little about moving forward (README: it fixed early r̂, not the final return).
             pretraining = iteration == pretrain_iteration
             num_rounds = args.initial_label_rounds if pretraining else 1
             initial = labels_wanted(

@@ -185,7 +185,11 @@ def plot(args: Args):
                 for r in rows:
                     if r["env_id"] != env_id or r["config"] != config:
                         continue
-                    logged = scalars(events_dir(args.work / f"{env_id}__{config}__{r['seed']}"))
+                    folder = args.work / f"{env_id}__{config}__{r['seed']}"
+                    if not (folder / "runs").is_dir():  # the CSV is committed, the work folders are not
+                        print(f"not plotted: {folder} has no TensorBoard logs")
+                        continue
+                    logged = scalars(events_dir(folder))
                     steps, values = np.array(logged.get(tag, logged["charts/episodic_return"])).T
                     grid = np.linspace(0, int(r["total_timesteps"]), 101)
                     curves.append([smoothed(steps, values, g, 0.05 * grid[-1]) for g in grid])
