@@ -179,11 +179,13 @@ TINY = ["--env-id", "HalfCheetah-v5", "--total-timesteps", "3072", "--num-steps"
 
 
 def test_diverse_queries_and_a_skipping_teacher_run(run_script, tmp_path):
-    run_script("prefppo_continuous.py", *TINY, "--num-labels", "12", "--query-selection", "diverse", "--teacher",
-               "skip", "--teacher-skip", "5")  # fmt: skip
+    # Hopper, whose typical segment return is positive (the healthy bonus): on HalfCheetah a random policy's is near 0,
+    # of either sign, and a threshold <= 0 skips nothing (B-Pref's rule)
+    run_script("prefppo_continuous.py", *TINY[2:], "--env-id", "Hopper-v5", "--num-labels", "12", "--query-selection",
+               "diverse", "--teacher", "skip", "--teacher-skip", "1")  # fmt: skip
     logged = scalars(next((tmp_path / "runs").iterdir()))
     assert logged["reward/queries"][-1] == 12  # the whole budget is asked ...
-    assert logged["reward/labels"][-1] < 12  # ... and the skipped ones are not in D (9 of 12 kept, seed 1)
+    assert 0 < logged["reward/labels"][-1] < 12  # ... and the skipped ones are not in D
 
 
 def constructed_segments(num_pairs, length=10):
