@@ -1063,6 +1063,9 @@ if __name__ == "__main__":
     envs.action_space.seed(args.seed + start_iteration)
     next_done = torch.zeros(args.num_envs).to(device)
     rl_total_steps = (args.num_iterations - args.num_random_iterations) * args.batch_size
+    initial = labels_wanted(  # the labels asked before RL starts
+        0, rl_total_steps, args.num_labels, args.initial_label_fraction, args.label_schedule_horizon
+    )
     pretrain_iteration = max(args.num_random_iterations, 1)  # the last random-policy rollout, or the first rollout
     recorded = []  # the rollouts, for --save-dataset
 
@@ -1120,9 +1123,6 @@ if __name__ == "__main__":
             # stays up longer, and say little about moving forward (README: it fixed early r̂, not the final return).
             pretraining = iteration == pretrain_iteration
             num_rounds = args.initial_label_rounds if pretraining else 1
-            initial = labels_wanted(
-                0, rl_total_steps, args.num_labels, args.initial_label_fraction, args.label_schedule_horizon
-            )
             for round_index in range(1, num_rounds + 1) if rl_iteration >= 0 else []:
                 round_share = math.ceil(initial * round_index / num_rounds)  # the initial labels by this round's end
                 if dataset is not None and pretraining:  # the initial labels, from the dataset
