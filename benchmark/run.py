@@ -9,6 +9,7 @@ A run already in the CSV is not run again, so the same command resumes an interr
 """
 
 import csv
+import importlib.metadata
 import os
 import shlex
 import shutil
@@ -61,7 +62,10 @@ CONFIGS = {
 }
 FIELDS = ["env_id", "config", "seed", "total_timesteps", "final_return_last10", "eval_return_mean", "eval_return_std",
           "training_return_last10", "sps", "wall_time_s", "labels_used", "reward_val_accuracy",
-          "true_reward_correlation", "command"]  # fmt: skip
+          "true_reward_correlation", "command", "versions"]  # fmt: skip
+# A seeded CPU run repeats exactly only with the same libraries: Hopper PPO seed 1 gave 3400 on an earlier session's
+# install and 3325 on a later one (README, Results), so each row says what it ran on.
+VERSIONS = ", ".join(f"{name} {importlib.metadata.version(name)}" for name in ("torch", "gymnasium", "mujoco", "numpy"))
 
 
 @dataclass
@@ -138,6 +142,7 @@ def run_one(args: Args, env_id: str, config: str, seed: int) -> dict:
         "reward_val_accuracy": last(logged.get("reward/val_accuracy", [])),
         "true_reward_correlation": last(logged.get("reward/true_reward_correlation", [])),
         "command": shlex.join(["python", "prefppo_continuous.py", *command[2:]]),
+        "versions": VERSIONS,
     }  # fmt: skip
     print(f"done {env_id} {config} seed={seed}: last10={row['final_return_last10']:.0f} "
           f"eval={row['eval_return_mean']:.0f} sps={row['sps']:.0f}", flush=True)  # fmt: skip
@@ -153,8 +158,10 @@ def read_rows(path: Path) -> list[dict]:
 
 def append_row(path: Path, row: dict):
     new = not path.exists()
+    with open(path) if not new else open(os.devnull) as f:
+        header = next(csv.reader(f), None) or FIELDS  # a CSV from before a column was added keeps its columns
     with open(path, "a", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=FIELDS)
+        writer = csv.DictWriter(f, fieldnames=header, extrasaction="ignore")
         if new:
             writer.writeheader()
         writer.writerow({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in row.items()})

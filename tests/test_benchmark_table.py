@@ -37,3 +37,19 @@ def test_table_gives_the_ratio_to_ppo_and_its_bootstrap_interval(tmp_path):
     assert rows["pref700"]["ratio to PPO"] == "0.90"
     assert rows["pref700"]["its 95% interval"] == "–"  # one seed: no interval
     assert rows["env"]["its 95% interval"] == "–"
+
+
+def test_rows_say_what_libraries_they_ran_on_and_old_csvs_keep_their_columns(tmp_path):
+    runner = load_runner()
+    row = dict.fromkeys(runner.FIELDS, 1.0) | {"env_id": "Hopper-v5", "config": "env", "seed": 1}
+    row |= {"command": "python prefppo_continuous.py", "versions": runner.VERSIONS}
+    new = tmp_path / "new.csv"
+    runner.append_row(new, row)
+    (read,) = runner.read_rows(new)
+    assert read["versions"] == runner.VERSIONS and "mujoco " in read["versions"]
+    old = tmp_path / "old.csv"  # written before the versions column existed
+    old_fields = [f for f in runner.FIELDS if f != "versions"]
+    old.write_text(",".join(old_fields) + "\n")
+    runner.append_row(old, row)
+    (read,) = runner.read_rows(old)
+    assert list(read) == old_fields and read["command"] == "python prefppo_continuous.py"
