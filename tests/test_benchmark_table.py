@@ -4,6 +4,9 @@ import csv
 import importlib.util
 from pathlib import Path
 
+import numpy as np
+import pytest
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -53,3 +56,14 @@ def test_rows_say_what_libraries_they_ran_on_and_old_csvs_keep_their_columns(tmp
     runner.append_row(old, row)
     (read,) = runner.read_rows(old)
     assert list(read) == old_fields and read["command"] == "python prefppo_continuous.py"
+
+
+def test_final_reward_fit_reads_the_reward_of_living_in_the_oracles_units(tmp_path):
+    spec = importlib.util.spec_from_file_location("final_reward", REPO / "benchmark" / "final_reward.py")
+    final_reward = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(final_reward)
+    oracle = np.array([1.0, 2.0, 4.0, 3.5])
+    slope, offset, correlation = final_reward.affine_fit(oracle, 0.3 * (oracle + 0.2))
+    assert (slope, offset, correlation) == pytest.approx((0.3, 0.2, 1.0))  # living worth 1.2 where the oracle pays 1
+    slope, offset, _ = final_reward.affine_fit(oracle, 2.0 * oracle - 1.0)
+    assert (slope, offset) == pytest.approx((2.0, -0.5))

@@ -1,13 +1,17 @@
 """Smoke runs of prefppo_continuous.py on real MuJoCo envs, and a short test that reward learning works."""
 
 import math
+import os
+import re
 import sqlite3
+import subprocess
+import sys
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import scalars
+from conftest import REPO, scalars
 
 from prefppo_continuous import (
     OracleReward,
@@ -107,6 +111,20 @@ def test_frozen_reward_diagnostic_pays_ppo_the_checkpoint_reward_or_the_oracle(r
     oracle_paid = scalars(next((tmp_path / "runs").glob("*oracle-paid*")))
     assert oracle_paid["reward/val_accuracy"][0] == online["reward/val_accuracy"][0]
     assert oracle_paid["reward/true_reward_correlation"][0] == pytest.approx(1.0)
+
+
+def test_final_reward_diagnostic_fits_a_runs_reward_to_the_oracles(run_script, tmp_path):
+    """benchmark/final_reward.py on a finished run's checkpoint: its final policy's steps, r̂ against the oracle."""
+    run_script("prefppo_continuous.py", "--env-id", "Hopper-v5", *TINY, "--num-labels", "10", "--exp-name", "final")
+    (checkpoint,) = (tmp_path / "runs").glob("*final*/checkpoint.pt")
+    command = [sys.executable, str(REPO / "benchmark" / "final_reward.py"), str(checkpoint), "--steps", "400"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.run(command, capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    found = re.search(r"(\d+) falls in 400 steps; alive steps: correlation (\S+), r̂ = (\S+) ×", proc.stdout)
+    assert found, proc.stdout
+    falls, correlation = int(found[1]), float(found[2])
+    assert 0 < falls < 400 and -1 <= correlation <= 1  # the tiny run's Hopper still falls, every 20-odd steps
 
 
 def test_random_phase_only_diagnostic_is_ppo_on_the_env_reward_after_the_random_policy_phase(run_script, tmp_path):
