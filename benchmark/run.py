@@ -157,9 +157,10 @@ def read_rows(path: Path) -> list[dict]:
 
 
 def append_row(path: Path, row: dict):
-    new = not path.exists()
-    with open(path) if not new else open(os.devnull) as f:
-        header = next(csv.reader(f), None) or FIELDS  # a CSV from before a column was added keeps its columns
+    new, header = not path.exists(), FIELDS
+    if not new:
+        with open(path) as f:
+            header = next(csv.reader(f), None) or FIELDS  # a CSV from before a column was added keeps its columns
     with open(path, "a", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=header, extrasaction="ignore")
         if new:

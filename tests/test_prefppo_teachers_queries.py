@@ -174,15 +174,20 @@ def test_k_center_picks_the_farthest_point_each_time():
     assert k_center_greedy(points, 2, torch.tensor([[10.0]])).tolist() == [0, 3]  # 10 is taken already
 
 
-TINY = ["--env-id", "HalfCheetah-v5", "--total-timesteps", "3072", "--num-steps", "512", "--num-minibatches", "4",
-        "--update-epochs", "2", "--eval-episodes", "0", "--pretrain-epochs", "2"]  # fmt: skip
+def tiny(env_id="HalfCheetah-v5", total_timesteps=3072):
+    """The flags of a run of a few seconds."""
+    return ["--env-id", env_id, "--total-timesteps", str(total_timesteps), "--num-steps", "512", "--num-minibatches",
+            "4", "--update-epochs", "2", "--eval-episodes", "0", "--pretrain-epochs", "2"]  # fmt: skip
+
+
+TINY = tiny()
 
 
 def test_diverse_queries_and_a_skipping_teacher_run(run_script, tmp_path):
     # Hopper, whose typical segment return is positive (the healthy bonus): on HalfCheetah a random policy's is near 0,
     # of either sign, and a threshold <= 0 skips nothing (B-Pref's rule)
-    run_script("prefppo_continuous.py", *TINY[2:], "--env-id", "Hopper-v5", "--num-labels", "12", "--query-selection",
-               "diverse", "--teacher", "skip", "--teacher-skip", "1")  # fmt: skip
+    run_script("prefppo_continuous.py", *tiny("Hopper-v5"), "--num-labels", "12", "--query-selection", "diverse",
+               "--teacher", "skip", "--teacher-skip", "1")  # fmt: skip
     logged = scalars(next((tmp_path / "runs").iterdir()))
     assert logged["reward/queries"][-1] == 12  # the whole budget is asked ...
     assert 0 < logged["reward/labels"][-1] < 12  # ... and the skipped ones are not in D
@@ -282,8 +287,7 @@ def stored_preferences(run_dir):
 
 def make_dataset(run_script, tmp_path, name="data.npz"):
     """A dataset written by one run (plain PPO on HalfCheetah, 2,048 steps), as a user would make one."""
-    run_script("prefppo_continuous.py", *TINY[:2], "--total-timesteps", "2048", *TINY[4:], "--reward-source", "env",
-               "--save-dataset", name)  # fmt: skip
+    run_script("prefppo_continuous.py", *tiny(total_timesteps=2048), "--reward-source", "env", "--save-dataset", name)
     return tmp_path / name
 
 
