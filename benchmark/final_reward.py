@@ -1,7 +1,9 @@
 """Diagnostic behind the README's "One session, one install": what a finished Hopper run's reward ensemble pays its
-final policy. Rolls out the final stochastic policy from a run's checkpoint and fits r̂ ≈ slope · (oracle + offset)
-over the steps where the Hopper is alive; `1 + offset` is r̂'s reward of living in the oracle's units (the oracle pays
-+1 a step while healthy), which decides whether ending the episode pays against the absorbing state's 0.
+final policy. Rolls out the stochastic policy of a run's last checkpoint (written before each iteration: one
+iteration, 2,048 steps by default, before the end) and fits r̂ ≈ slope · (oracle + offset) over the steps where the
+Hopper is alive; `1 + offset` is r̂'s reward of living in the oracle's units (the oracle pays +1 a step while
+healthy), which decides whether ending the episode pays against the absorbing state's 0. Also prints what r̂ pays
+for the policy's own action noise (`noise_bonus`): the oracle pays nothing for it.
 
     python benchmark/final_reward.py benchmark/work/rerun/Hopper-v5__pref1400__1/runs/*/checkpoint.pt
 """
@@ -23,6 +25,14 @@ def affine_fit(oracle: np.ndarray, r_hat: np.ndarray) -> tuple[float, float, flo
     slope = np.cov(oracle, r_hat, bias=True)[0, 1] / oracle.var()
     offset = (r_hat.mean() - slope * oracle.mean()) / slope
     return float(slope), float(offset), float(np.corrcoef(oracle, r_hat)[0, 1])
+
+
+def noise_bonus(reward_fn, obs, mean_actions, action_std, draws=16):
+    """Mean over the steps of E[r̂(s, clip(μ + σε))] − r̂(s, clip(μ)), ε ~ N(0, 1): what r̂ pays for acting noisily."""
+    noisy_actions = (mean_actions + action_std * torch.randn(draws, *mean_actions.shape)).clamp(-1, 1)
+    with torch.no_grad():
+        noisy = torch.stack([reward_fn(obs, actions) for actions in noisy_actions]).mean(0)
+        return float((noisy - reward_fn(obs, mean_actions.clamp(-1, 1))).mean())
 
 
 if __name__ == "__main__":
@@ -50,13 +60,18 @@ if __name__ == "__main__":
             with torch.no_grad():
                 obs = torch.tensor(prefppo.normalize_obs(raw_obs, checkpoint["obs_rms"]), dtype=torch.float32)
                 action = agent.get_action_and_value(obs)[0].clamp(-1, 1)  # what the env's ClipAction executes
+                mean_action = agent.actor_mean(obs)
             next_raw_obs, oracle, terminated, _, _ = envs.step(action.numpy())
-            steps.append((raw_obs[0], action[0].numpy(), oracle[0], terminated[0]))
+            steps.append((raw_obs[0], action[0].numpy(), mean_action[0].numpy(), oracle[0], terminated[0]))
             raw_obs = next_raw_obs
-        obs, actions, oracle, fell = (np.array(x) for x in zip(*steps, strict=True))
+        obs, actions, mean_actions, oracle, fell = (np.array(x) for x in zip(*steps, strict=True))
+        obs = torch.tensor(obs, dtype=torch.float32)
         with torch.no_grad():
-            r_hat = reward_ensemble(torch.tensor(obs, dtype=torch.float32), torch.tensor(actions)).numpy()
+            r_hat = reward_ensemble(obs, torch.tensor(actions)).numpy()
         slope, offset, correlation = affine_fit(oracle[~fell], r_hat[~fell])
+        action_std = agent.actor_logstd.detach().exp()
+        bonus = noise_bonus(reward_ensemble, obs[~fell], torch.tensor(mean_actions[~fell]), action_std) / slope
         print(f"{path}: {fell.sum()} falls in {options.steps} steps; alive steps: correlation "
               f"{correlation:.3f}, r̂ = {slope:.3f} × (oracle {offset:+.2f}), "
-              f"living worth {1 + offset:.2f} a step (the oracle's: 1)")  # fmt: skip
+              f"living worth {1 + offset:.2f} a step (the oracle's: 1); action std {action_std.mean():.2f}, "
+              f"r̂ pays its noise {bonus:+.4f} a step (the oracle's: 0)")  # fmt: skip

@@ -1,4 +1,5 @@
-"""benchmark/run.py's table: the ratio of means to PPO and its bootstrap interval, against hand computations."""
+"""benchmark/run.py's table (the ratio of means to PPO, its bootstrap interval) and final_reward.py's measures, against
+hand computations."""
 
 import csv
 import importlib.util
@@ -6,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -58,12 +60,31 @@ def test_rows_say_what_libraries_they_ran_on_and_old_csvs_keep_their_columns(tmp
     assert list(read) == old_fields and read["command"] == "python prefppo_continuous.py"
 
 
-def test_final_reward_fit_reads_the_reward_of_living_in_the_oracles_units(tmp_path):
+def load_final_reward():
     spec = importlib.util.spec_from_file_location("final_reward", REPO / "benchmark" / "final_reward.py")
     final_reward = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(final_reward)
+    return final_reward
+
+
+def test_final_reward_fit_reads_the_reward_of_living_in_the_oracles_units():
+    final_reward = load_final_reward()
     oracle = np.array([1.0, 2.0, 4.0, 3.5])
     slope, offset, correlation = final_reward.affine_fit(oracle, 0.3 * (oracle + 0.2))
     assert (slope, offset, correlation) == pytest.approx((0.3, 0.2, 1.0))  # living worth 1.2 where the oracle pays 1
     slope, offset, _ = final_reward.affine_fit(oracle, 2.0 * oracle - 1.0)
     assert (slope, offset) == pytest.approx((2.0, -0.5))
+
+
+def test_noise_bonus_is_what_a_reward_pays_for_the_policys_action_noise():
+    """Against hand computations: E[Σ(σε)²] = 3σ² for a reward of Σa², and with the mean action on the bound 1 of a
+    reward Σa the clip keeps only the downward half of the noise, 3 E[min(σε, 0)] = −3σ / √(2π)."""
+    final_reward = load_final_reward()
+    torch.manual_seed(0)
+    obs, std = torch.zeros(4000, 5), torch.full((3,), 0.1)
+    squared = final_reward.noise_bonus(lambda o, a: (a**2).sum(-1), obs, torch.zeros(4000, 3), std)
+    assert squared == pytest.approx(3 * 0.1**2, abs=5e-4)
+    at_bound = final_reward.noise_bonus(lambda o, a: a.sum(-1), obs, torch.ones(4000, 3), std)
+    assert at_bound == pytest.approx(-3 * 0.1 / np.sqrt(2 * np.pi), abs=3e-3)
+    linear_inside = final_reward.noise_bonus(lambda o, a: a.sum(-1), obs, torch.zeros(4000, 3), std)
+    assert linear_inside == pytest.approx(0.0, abs=3e-3)

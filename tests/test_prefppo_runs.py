@@ -125,6 +125,9 @@ def test_final_reward_diagnostic_fits_a_runs_reward_to_the_oracles(run_script, t
     assert found, proc.stdout
     falls, correlation = int(found[1]), float(found[2])
     assert 0 < falls < 400 and -1 <= correlation <= 1  # the tiny run's Hopper still falls, every 20-odd steps
+    noise = re.search(r"action std (\S+), r̂ pays its noise (\S+) a step", proc.stdout)
+    assert noise and float(noise[1]) == pytest.approx(1.0, abs=0.1)  # a tiny run's policy keeps its initial std 1
+    assert np.isfinite(float(noise[2]))
 
 
 def test_random_phase_only_diagnostic_is_ppo_on_the_env_reward_after_the_random_policy_phase(run_script, tmp_path):
