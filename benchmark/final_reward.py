@@ -58,9 +58,9 @@ if __name__ == "__main__":
         steps = []
         for _ in range(options.steps):
             with torch.no_grad():
-                obs = torch.tensor(prefppo.normalize_obs(raw_obs, checkpoint["obs_rms"]), dtype=torch.float32)
-                action = agent.get_action_and_value(obs)[0].clamp(-1, 1)  # what the env's ClipAction executes
-                mean_action = agent.actor_mean(obs)
+                policy_obs = torch.tensor(prefppo.normalize_obs(raw_obs, checkpoint["obs_rms"]), dtype=torch.float32)
+                action = agent.get_action_and_value(policy_obs)[0].clamp(-1, 1)  # what the env's ClipAction executes
+                mean_action = agent.actor_mean(policy_obs)
             next_raw_obs, oracle, terminated, _, _ = envs.step(action.numpy())
             steps.append((raw_obs[0], action[0].numpy(), mean_action[0].numpy(), oracle[0], terminated[0]))
             raw_obs = next_raw_obs

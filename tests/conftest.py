@@ -14,10 +14,11 @@ REPO = Path(__file__).resolve().parents[1]
 def run_script(tmp_path):
     """Runs a script of the repo in a fresh folder with one thread, as a user would; returns the finished process."""
 
-    def run(script, *args, check=True, timeout=600):
+    def run(script, *args, check=True, timeout=600, no_cuda=True):
+        """`no_cuda=False` for a script without the training scripts' `--cuda` flag (benchmark/final_reward.py)."""
         env = dict(os.environ, OMP_NUM_THREADS="1", MUJOCO_GL="egl", PYTHONUNBUFFERED="1")
         proc = subprocess.run(
-            [sys.executable, str(REPO / script), "--no-cuda", *args],
+            [sys.executable, str(REPO / script), *(["--no-cuda"] if no_cuda else []), *args],
             cwd=tmp_path, env=env, capture_output=True, text=True, timeout=timeout,
         )  # fmt: skip
         if check:

@@ -12,15 +12,16 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 
 
-def load_runner():
-    spec = importlib.util.spec_from_file_location("benchmark_run", REPO / "benchmark" / "run.py")
-    runner = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(runner)
-    return runner
+def load_benchmark(name: str):
+    """benchmark/<name>.py as a module (benchmark/ is not a package)."""
+    spec = importlib.util.spec_from_file_location(f"benchmark_{name}", REPO / "benchmark" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def test_table_gives_the_ratio_to_ppo_and_its_bootstrap_interval(tmp_path):
-    runner = load_runner()
+    runner = load_benchmark("run")
     returns = {("env", 1): 100, ("env", 2): 100, ("pref1400", 1): 50, ("pref1400", 2): 150, ("pref700", 1): 90}
     path = tmp_path / "results.csv"
     with open(path, "w", newline="") as f:
@@ -45,7 +46,7 @@ def test_table_gives_the_ratio_to_ppo_and_its_bootstrap_interval(tmp_path):
 
 
 def test_rows_say_what_libraries_they_ran_on_and_old_csvs_keep_their_columns(tmp_path):
-    runner = load_runner()
+    runner = load_benchmark("run")
     row = dict.fromkeys(runner.FIELDS, 1.0) | {"env_id": "Hopper-v5", "config": "env", "seed": 1}
     row |= {"command": "python prefppo_continuous.py", "versions": runner.VERSIONS}
     new = tmp_path / "new.csv"
@@ -60,15 +61,8 @@ def test_rows_say_what_libraries_they_ran_on_and_old_csvs_keep_their_columns(tmp
     assert list(read) == old_fields and read["command"] == "python prefppo_continuous.py"
 
 
-def load_final_reward():
-    spec = importlib.util.spec_from_file_location("final_reward", REPO / "benchmark" / "final_reward.py")
-    final_reward = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(final_reward)
-    return final_reward
-
-
 def test_final_reward_fit_reads_the_reward_of_living_in_the_oracles_units():
-    final_reward = load_final_reward()
+    final_reward = load_benchmark("final_reward")
     oracle = np.array([1.0, 2.0, 4.0, 3.5])
     slope, offset, correlation = final_reward.affine_fit(oracle, 0.3 * (oracle + 0.2))
     assert (slope, offset, correlation) == pytest.approx((0.3, 0.2, 1.0))  # living worth 1.2 where the oracle pays 1
@@ -79,7 +73,7 @@ def test_final_reward_fit_reads_the_reward_of_living_in_the_oracles_units():
 def test_noise_bonus_is_what_a_reward_pays_for_the_policys_action_noise():
     """Against hand computations: E[Σ(σε)²] = 3σ² for a reward of Σa², and with the mean action on the bound 1 of a
     reward Σa the clip keeps only the downward half of the noise, 3 E[min(σε, 0)] = −3σ / √(2π)."""
-    final_reward = load_final_reward()
+    final_reward = load_benchmark("final_reward")
     torch.manual_seed(0)
     obs, std = torch.zeros(4000, 5), torch.full((3,), 0.1)
     squared = final_reward.noise_bonus(lambda o, a: (a**2).sum(-1), obs, torch.zeros(4000, 3), std)

@@ -1,17 +1,14 @@
 """Smoke runs of prefppo_continuous.py on real MuJoCo envs, and a short test that reward learning works."""
 
 import math
-import os
 import re
 import sqlite3
-import subprocess
-import sys
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import REPO, scalars
+from conftest import scalars
 
 from prefppo_continuous import (
     OracleReward,
@@ -117,10 +114,7 @@ def test_final_reward_diagnostic_fits_a_runs_reward_to_the_oracles(run_script, t
     """benchmark/final_reward.py on a finished run's checkpoint: its final policy's steps, r̂ against the oracle."""
     run_script("prefppo_continuous.py", "--env-id", "Hopper-v5", *TINY, "--num-labels", "10", "--exp-name", "final")
     (checkpoint,) = (tmp_path / "runs").glob("*final*/checkpoint.pt")
-    command = [sys.executable, str(REPO / "benchmark" / "final_reward.py"), str(checkpoint), "--steps", "400"]
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    proc = subprocess.run(command, capture_output=True, text=True, timeout=300, env=env)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    proc = run_script("benchmark/final_reward.py", str(checkpoint), "--steps", "400", no_cuda=False, timeout=300)
     found = re.search(r"(\d+) falls in 400 steps; alive steps: correlation (\S+), r̂ = (\S+) ×", proc.stdout)
     assert found, proc.stdout
     falls, correlation = int(found[1]), float(found[2])
