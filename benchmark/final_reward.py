@@ -31,7 +31,7 @@ def noise_bonus(reward_fn, obs, mean_actions, action_std, draws=16):
     """Mean over the steps of E[r̂(s, clip(μ + σε))] − r̂(s, clip(μ)), ε ~ N(0, 1): what r̂ pays for acting noisily."""
     noisy_actions = (mean_actions + action_std * torch.randn(draws, *mean_actions.shape)).clamp(-1, 1)
     with torch.no_grad():
-        noisy = torch.stack([reward_fn(obs, actions) for actions in noisy_actions]).mean(0)
+        noisy = reward_fn(obs.expand(draws, *obs.shape), noisy_actions).mean(0)  # all draws in one batched call
         return float((noisy - reward_fn(obs, mean_actions.clamp(-1, 1))).mean())
 
 
