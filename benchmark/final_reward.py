@@ -1,11 +1,15 @@
-"""Diagnostic behind the README's "One session, one install": what a finished Hopper run's reward ensemble pays its
-final policy. Rolls out the stochastic policy of a run's last checkpoint (written before each iteration: one
+"""Diagnostic behind the README's Results: what a finished Hopper run's final policy earns, and what its reward
+ensemble pays it. Rolls out the stochastic policy of a run's last checkpoint (written before each iteration: one
 iteration, 2,048 steps by default, before the end) and fits r̂ ≈ slope · (oracle + offset) over the steps where the
 Hopper is alive; `1 + offset` is r̂'s reward of living in the oracle's units (the oracle pays +1 a step while
 healthy), which decides whether ending the episode pays against the absorbing state's 0. Also prints what r̂ pays
-for the policy's own action noise (`noise_bonus`): the oracle pays nothing for it.
+for the policy's own action noise (`noise_bonus`): the oracle pays nothing for it. With `--episodes N` it also plays
+N whole episodes of the standard env with the stochastic policy (`stochastic_return`): the issue's measure, the
+true return of training episodes, from more episodes than the last 10 of a run; `--action-std` replaces the
+policy's own noise. PPO's checkpoints (`--reward-source env`) have no reward ensemble: only the episodes are played.
 
     python benchmark/final_reward.py benchmark/work/rerun/Hopper-v5__pref1400__1/runs/*/checkpoint.pt
+    python benchmark/final_reward.py benchmark/work/rerun/Hopper-v5__*/runs/*/checkpoint.pt --steps 0 --episodes 50
 """
 
 import argparse
@@ -35,10 +39,39 @@ def noise_bonus(reward_fn, obs, mean_actions, action_std, draws=16):
         return float((noisy - reward_fn(obs, mean_actions.clamp(-1, 1))).mean())
 
 
+def stochastic_return(agent, obs_rms, env_id: str, episodes: int, action_std=None, seed: int = 0):
+    """True returns and lengths of whole standard-env episodes played by the stochastic policy, as in training:
+    actions μ + σε with the policy's σ (or `action_std`), clipped by the env's ClipAction."""
+    env = prefppo.make_env(env_id, 0, False, "final_reward", False)()
+    log_std = (
+        agent.actor_logstd.detach() if action_std is None else torch.full_like(agent.actor_logstd, action_std).log()
+    )
+    torch.manual_seed(seed)
+    returns, lengths = [], []
+    for episode in range(episodes):
+        raw_obs, _ = env.reset(seed=seed + episode)
+        total, length, done = 0.0, 0, False
+        while not done:
+            with torch.no_grad():
+                policy_obs = torch.tensor(prefppo.normalize_obs(raw_obs[None], obs_rms), dtype=torch.float32)
+                mean_action = agent.actor_mean(policy_obs)
+                action = mean_action + log_std.exp() * torch.randn_like(mean_action)
+            raw_obs, reward, terminated, truncated, _ = env.step(action[0].numpy())
+            total, length, done = total + float(reward), length + 1, terminated or truncated
+        returns.append(total)
+        lengths.append(length)
+    env.close()
+    return np.array(returns), np.array(lengths)
+
+
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("checkpoints", nargs="+", type=Path, help="runs' runs/<run>/checkpoint.pt")
-    parser.add_argument("--steps", type=int, default=8000, help="steps of the final policy to look at")
+    parser.add_argument("--steps", type=int, default=8000, help="steps of the final policy to fit r̂ on (0: none)")
+    parser.add_argument("--episodes", type=int, default=0, help="whole standard-env episodes to play (0: none)")
+    parser.add_argument(
+        "--action-std", type=float, default=None, help="the episodes' action std (default: the policy's)"
+    )
     options = parser.parse_args()
     torch.set_num_threads(1)
     for path in options.checkpoints:
@@ -50,6 +83,18 @@ if __name__ == "__main__":
         )
         agent = prefppo.Agent(envs)
         agent.load_state_dict(checkpoint["agent"])
+        action_std = agent.actor_logstd.detach().exp()
+        if options.episodes:
+            returns, lengths = stochastic_return(
+                agent, checkpoint["obs_rms"], env_id, options.episodes, options.action_std
+            )
+            played_at = "" if options.action_std is None else f", played at {options.action_std}"
+            print(f"{path}: {options.episodes} episodes of the stochastic policy (action std "
+                  f"{action_std.mean():.2f}{played_at}): "
+                  f"true return {returns.mean():.0f} ± {returns.std(ddof=1) / np.sqrt(len(returns)):.0f}, "
+                  f"{(lengths < 200).sum()} end within 200 steps")  # fmt: skip
+        if not options.steps or "reward_ensemble" not in checkpoint:
+            continue
         obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
         reward_ensemble = prefppo.RewardEnsemble(obs_dim, act_dim, checkpoint["args"]["ensemble_size"], 0.0).eval()
         reward_ensemble.load_state_dict(checkpoint["reward_ensemble"])  # its last normalisation included
@@ -69,7 +114,6 @@ if __name__ == "__main__":
         with torch.no_grad():
             r_hat = reward_ensemble(obs, torch.tensor(actions)).numpy()
         slope, offset, correlation = affine_fit(oracle[~fell], r_hat[~fell])
-        action_std = agent.actor_logstd.detach().exp()
         bonus = noise_bonus(reward_ensemble, obs[~fell], torch.tensor(mean_actions[~fell]), action_std) / slope
         print(f"{path}: {fell.sum()} falls in {options.steps} steps; alive steps: correlation "
               f"{correlation:.3f}, r̂ = {slope:.3f} × (oracle {offset:+.2f}), "

@@ -82,3 +82,29 @@ def test_noise_bonus_is_what_a_reward_pays_for_the_policys_action_noise():
     assert at_bound == pytest.approx(-3 * 0.1 / np.sqrt(2 * np.pi), abs=3e-3)
     linear_inside = final_reward.noise_bonus(lambda o, a: a.sum(-1), obs, torch.zeros(4000, 3), std)
     assert linear_inside == pytest.approx(0.0, abs=3e-3)
+
+
+def test_stochastic_return_plays_whole_standard_env_episodes_with_the_policys_noise():
+    """With its noise at 1e-9 the policy plays its mean actions: the returns are those of the standard Hopper-v5 stepped
+    by hand with the clipped mean actions from the same resets; with its own noise (std 1) the episodes differ."""
+    import gymnasium as gym
+    from gymnasium.wrappers.utils import RunningMeanStd
+
+    final_reward = load_benchmark("final_reward")
+    prefppo = final_reward.prefppo
+    torch.manual_seed(0)
+    envs = gym.vector.SyncVectorEnv([prefppo.make_env("Hopper-v5", 0, False, "test", False)])
+    agent, obs_rms = prefppo.Agent(envs), RunningMeanStd(shape=(11,))
+    returns, lengths = final_reward.stochastic_return(agent, obs_rms, "Hopper-v5", 2, action_std=1e-9, seed=7)
+    for episode in range(2):
+        env = gym.make("Hopper-v5")
+        obs, _ = env.reset(seed=7 + episode)
+        total, length, done = 0.0, 0, False
+        while not done:
+            with torch.no_grad():
+                mean = agent.actor_mean(torch.tensor(prefppo.normalize_obs(obs[None], obs_rms), dtype=torch.float32))
+            obs, reward, terminated, truncated, _ = env.step(mean[0].clamp(-1, 1).numpy())
+            total, length, done = total + float(reward), length + 1, terminated or truncated
+        assert (returns[episode], lengths[episode]) == pytest.approx((total, length), rel=1e-6)
+    noisy, _ = final_reward.stochastic_return(agent, obs_rms, "Hopper-v5", 2, seed=7)
+    assert not np.allclose(noisy, returns)

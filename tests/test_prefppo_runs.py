@@ -114,7 +114,14 @@ def test_final_reward_diagnostic_fits_a_runs_reward_to_the_oracles(run_script, t
     """benchmark/final_reward.py on a finished run's checkpoint: its final policy's steps, r̂ against the oracle."""
     run_script("prefppo_continuous.py", "--env-id", "Hopper-v5", *TINY, "--num-labels", "10", "--exp-name", "final")
     (checkpoint,) = (tmp_path / "runs").glob("*final*/checkpoint.pt")
-    proc = run_script("benchmark/final_reward.py", str(checkpoint), "--steps", "400", no_cuda=False, timeout=300)
+    proc = run_script(
+        "benchmark/final_reward.py", str(checkpoint), "--steps", "400", "--episodes", "3", no_cuda=False, timeout=300
+    )
+    played = re.search(
+        r"3 episodes of the stochastic policy \(action std (\S+)\): true return (\S+) ± (\S+), (\d) end", proc.stdout
+    )
+    assert played, proc.stdout
+    assert float(played[1]) == pytest.approx(1.0, abs=0.1) and int(played[4]) == 3  # a tiny run's Hopper falls soon
     found = re.search(r"(\d+) falls in 400 steps; alive steps: correlation (\S+), r̂ = (\S+) ×", proc.stdout)
     assert found, proc.stdout
     falls, correlation = int(found[1]), float(found[2])
