@@ -168,7 +168,8 @@ class Args:
 
 
 # Segment lengths (steps) of rl-teacher's 1.5 s clips, rl_teacher/envs.py.
-SEGMENT_LENGTH = {"Hopper": 60, "Walker2d": 45, "HalfCheetah": 30, "Swimmer": 60, "Ant": 30, "Reacher": 15}
+SEGMENT_LENGTH = {"Hopper": 60, "Walker2d": 45, "HalfCheetah": 30, "Swimmer": 60, "Ant": 30, "Reacher": 15,
+                  "InvertedPendulum": 15, "InvertedDoublePendulum": 15}  # fmt: skip
 
 
 def fail(message: str):
@@ -255,10 +256,20 @@ def check_args(args: Args) -> None:
 # ---------------------------------------------------------------------------------------------------------------
 # Environment
 # ---------------------------------------------------------------------------------------------------------------
-# What the oracle sees of the task: rl-teacher's reward terms (rl_teacher/envs.py, by one of the paper's authors)
-# without control costs, which a rater cannot see.
-TEACHER_REWARD = {"Hopper": "reward_forward", "Walker2d": "reward_forward", "Ant": "reward_forward",
-                  "HalfCheetah": "reward_forward", "Swimmer": "reward_forward", "Reacher": "reward_dist"}  # fmt: skip
+# What the oracle sees of the task, per step: rl-teacher's rewards (rl_teacher/envs.py, by one of the paper's authors)
+# without control costs, which a rater cannot see. Arguments: the MuJoCo env, the step's info and the env's reward.
+TEACHER_REWARD = {
+    "Hopper": lambda sim, info, reward: info["reward_forward"],
+    "Walker2d": lambda sim, info, reward: info["reward_forward"],
+    "Ant": lambda sim, info, reward: info["reward_forward"],
+    "HalfCheetah": lambda sim, info, reward: info["reward_forward"],
+    "Swimmer": lambda sim, info, reward: info["reward_forward"],
+    "Reacher": lambda sim, info, reward: info["reward_dist"],
+    # the env pays 1 for every step the pole stays up; its tilt, which a rater sees, grades the steps that stay up
+    "InvertedPendulum": lambda sim, info, reward: reward - sim.data.qpos[1] ** 2,
+    # the env's reward, and the height of the tip above the 1 m at which the episode ends, which a rater sees
+    "InvertedDoublePendulum": lambda sim, info, reward: reward + 10 * (sim.data.site_xpos[0, 2] - 1),
+}
 
 
 class OracleReward(gym.Wrapper):
@@ -271,7 +282,8 @@ class OracleReward(gym.Wrapper):
         super().__init__(env)
         self.fixed_horizon = fixed_horizon
         self.teacher_reward = TEACHER_REWARD.get(env.spec.name) if fixed_horizon or oracle_reward else None
-        self.healthy_reward = getattr(env.unwrapped, "_healthy_reward", 0.0)
+        # the bonus of the envs that end when unhealthy (Hopper, Walker2d, Ant); the pendulums' reward includes theirs
+        self.healthy_reward = env.unwrapped._healthy_reward if hasattr(env.unwrapped, "is_healthy") else 0.0
 
     def reset(self, **kwargs):
         self.standard_return, self.standard_length, self.standard_done = 0.0, 0, False
@@ -288,7 +300,8 @@ class OracleReward(gym.Wrapper):
             self.standard_done = terminated or not healthy
         if self.teacher_reward is not None:
             # instead of termination, a state where the standard env would have ended costs its healthy bonus
-            reward = info[self.teacher_reward] + (self.healthy_reward if healthy else -self.healthy_reward)
+            alive_bonus = self.healthy_reward if healthy else -self.healthy_reward
+            reward = self.teacher_reward(self.env.unwrapped, info, float(reward)) + alive_bonus
         self.training_return += float(reward)
         if self.fixed_horizon:
             terminated = False
@@ -375,18 +388,33 @@ class RewardEnsemble(nn.Module):
             EnsembleLinear(k, 64, 64), nn.LeakyReLU(0.01), nn.Dropout(dropout),
             EnsembleLinear(k, 64, 1),
         )  # fmt: skip
+        self.register_buffer("input_mean", torch.zeros(obs_dim + act_dim))
+        self.register_buffer("input_std", torch.ones(obs_dim + act_dim))
         self.register_buffer("member_mean", torch.zeros(k))
         self.register_buffer("member_std", torch.ones(k))
         self.register_buffer("reward_mean", torch.zeros(()))
         self.register_buffer("reward_std", torch.ones(()))
 
+    @torch.no_grad()
+    def fit_input_scale(self, obs, actions):
+        """Standardises each input dimension by its mean and std over the given steps, once, before the first labels.
+        Raw dimensions differ up to 100x in scale (Reacher: joint velocities std 9, the fingertip-to-target vector its
+        reward depends on 0.1), while initialisation, Adam's step and L2 treat every weight alike: a small dimension
+        needs large weights, which come slowly and cost the most L2. Fixed afterwards, so that a stored segment means
+        the same to the model for the whole run (pitfalls.md); a dimension constant over the steps keeps its scale."""
+        steps = torch.cat([obs, actions], -1).flatten(0, -2)
+        steps = steps[~steps.isnan().any(-1)]
+        std = steps.std(0)
+        self.input_mean, self.input_std = steps.mean(0), torch.where(std > 1e-6, std, 1.0)
+
     def member_rewards(self, obs, actions):
         """Per-step reward of every member: (..., D) -> (K, ...). A NaN observation is a step after the episode ended,
         in the absorbing state, which earns 0 (as the env's reward does): this pins the offset of the learned reward."""
-        ended = obs.isnan().any(-1)
-        x = torch.cat([obs, actions], -1).nan_to_num()
-        rewards = self.net(x.reshape(-1, x.shape[-1])).reshape(-1, *x.shape[:-1])
-        return rewards.masked_fill(ended, 0.0)
+        alive = ~obs.isnan().any(-1)
+        x = (torch.cat([obs, actions], -1) - self.input_mean) / self.input_std
+        rewards = x.new_zeros(len(self.member_mean), *x.shape[:-1])
+        rewards[:, alive] = self.net(x[alive]).squeeze(-1)  # only the steps before the end: on Hopper a third
+        return rewards
 
     def segment_returns(self, seg_obs, seg_actions):
         """Summed, undiscounted reward of each segment per member (Eq. 1): (..., L, D) -> (K, ...)."""
@@ -435,9 +463,10 @@ def preference_loss(returns, mu, label_noise):
     return -(mu * log_p_first + (1 - mu) * log_p_second)
 
 
-# How far from --reward-l2 adaptive L2 may go. In PrefPPO's Hopper and HalfCheetah runs, healthy members' L2 went from
-# 1e-12 to 0.54 (HalfCheetah's mostly 0.03 to 0.4); members it flattened for good had reached 342 to 3,500.
-L2_RANGE = (0.1, 1000.0)
+# How far from --reward-l2 adaptive L2 may go. With a few hundred labels the validation loss stays above 1.5x the
+# training loss, so the rule raises L2 to its cap: at 1000x (1.0) it flattened Reacher's reward (README), at 10x the
+# model learns on every task of Fig. 1; unbounded, it grew some members' L2 to 3,500 and zeroed them for good.
+L2_RANGE = (0.1, 10.0)
 
 
 def adapt_l2(l2_coef, train_loss, val_loss, factor=1.1, bounds=(0.0, math.inf)):
@@ -642,6 +671,12 @@ class SegmentPool:
 
     def num_segments(self) -> int:
         return sum(len(starts) for *_, starts in self.rollouts)
+
+    def steps(self):
+        """Every step of the pool: raw obs (n, D) and executed actions (n, A)."""
+        raw_obs = torch.cat([rollout[0].flatten(0, 1) for rollout in self.rollouts])
+        actions = torch.cat([rollout[1].flatten(0, 1) for rollout in self.rollouts])
+        return raw_obs, actions
 
     def sample_segments(self, num: int):
         """Uniform over valid segments of the pool: obs (n, L, D), actions (n, L, A), true rewards (n, L), simulator
@@ -1122,6 +1157,8 @@ if __name__ == "__main__":
             # the rounds before: on Hopper, pairs picked by the untrained ensemble are mostly decided by which segment
             # stays up longer, and say little about moving forward (README: it fixed early r̂, not the final return).
             pretraining = iteration == pretrain_iteration
+            if pretraining:  # the reward model's input scale, from the steps the initial queries are cut from
+                reward_ensemble.fit_input_scale(*(pool if dataset is None else offline_pool).steps())
             num_rounds = args.initial_label_rounds if pretraining else 1
             for round_index in range(1, num_rounds + 1) if rl_iteration >= 0 else []:
                 round_share = math.ceil(initial * round_index / num_rounds)  # the initial labels by this round's end

@@ -19,6 +19,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch
+from gymnasium.wrappers.utils import RunningMeanStd
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import prefppo_continuous as prefppo  # noqa: E402
@@ -66,7 +67,9 @@ def stochastic_return(agent, obs_rms, env_id: str, episodes: int, action_std=Non
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("checkpoints", nargs="+", type=Path, help="runs' runs/<run>/checkpoint.pt")
+    parser.add_argument(
+        "checkpoints", nargs="+", type=Path, help="runs' runs/<run>/checkpoint.pt, or the final <run>/*.cleanrl_model"
+    )
     parser.add_argument("--steps", type=int, default=8000, help="steps of the final policy to fit r̂ on (0: none)")
     parser.add_argument("--episodes", type=int, default=0, help="whole standard-env episodes to play (0: none)")
     parser.add_argument(
@@ -76,6 +79,10 @@ if __name__ == "__main__":
     torch.set_num_threads(1)
     for path in options.checkpoints:
         checkpoint = torch.load(path, weights_only=False, map_location="cpu")
+        if isinstance(checkpoint["obs_rms"], dict):  # a --save-model file: the final policy, its statistics as a dict
+            obs_rms = RunningMeanStd(shape=checkpoint["obs_rms"]["mean"].shape)
+            obs_rms.mean, obs_rms.var, obs_rms.count = (checkpoint["obs_rms"][k] for k in ("mean", "var", "count"))
+            checkpoint["obs_rms"] = obs_rms
         env_id = checkpoint["args"]["env_id"]
         envs = gym.vector.SyncVectorEnv(
             [prefppo.make_env(env_id, 0, False, "final_reward", False, oracle_reward=True)],

@@ -9,8 +9,11 @@ A run already in the CSV is not run again, so the same command resumes an interr
 """
 
 import csv
+import functools
 import importlib.metadata
+import math
 import os
+import re
 import shlex
 import shutil
 import subprocess
@@ -60,9 +63,18 @@ CONFIGS = {
     "pref1400-no-segments": ["--num-labels", "1400", "--segment-length", "1"],
     "pref1400-target": ["--num-labels", "1400", "--reward-loss", "regression"],
 }
+# The paper's Fig. 1 (Sec. 3.1.1), in its order. Steps per run: 1M for the locomotion tasks; for the other three, where
+# this script's PPO on the true reward has settled (README, Results).
+PAPER_TASKS = ["Hopper-v5", "Walker2d-v5", "HalfCheetah-v5", "Swimmer-v5", "Ant-v5", "Reacher-v5",
+               "InvertedPendulum-v5", "InvertedDoublePendulum-v5"]  # fmt: skip
+STEPS = {"Reacher-v5": 1_000_000, "InvertedPendulum-v5": 1_000_000, "InvertedDoublePendulum-v5": 1_000_000}
 FIELDS = ["env_id", "config", "seed", "total_timesteps", "final_return_last10", "eval_return_mean", "eval_return_std",
           "training_return_last10", "sps", "wall_time_s", "labels_used", "reward_val_accuracy",
-          "true_reward_correlation", "command", "versions"]  # fmt: skip
+          "true_reward_correlation", "command", "versions", "final_return_50ep", "final_return_50ep_se",
+          "action_std"]  # fmt: skip
+# What benchmark/final_reward.py prints of the final stochastic policy's whole standard-env episodes.
+FINAL_EPISODES = 50
+FINAL_LINE = re.compile(r"episodes of the stochastic policy \(action std (\S+)\): true return (\S+) ± (\S+),")
 # A seeded CPU run repeats exactly only with the same libraries: Hopper PPO seed 1 gave 3400 on an earlier session's
 # install and 3325 on a later one (README, Results), so each row says what it ran on.
 VERSIONS = ", ".join(f"{name} {importlib.metadata.version(name)}" for name in ("torch", "gymnasium", "mujoco", "numpy"))
@@ -78,8 +90,8 @@ class Args:
     """seeds"""
     jobs: int = 2
     """runs side by side, each with one thread (one per core)"""
-    total_timesteps: int = 1_000_000
-    """steps per run"""
+    total_timesteps: int | None = None
+    """steps per run (default: the env's in STEPS, else 1M)"""
     csv: Path = HERE / "results.csv"
     """where the rows go; the table (.md) and the plots (.png) are written next to it"""
     work: Path = HERE / "work"
@@ -110,11 +122,33 @@ def last(series, default=float("nan")):
     return series[-1][1] if series else default
 
 
+def steps_of(args: Args, env_id: str) -> int:
+    return args.total_timesteps or STEPS.get(env_id, 1_000_000)
+
+
+def final_policy_return(folder: Path) -> dict:
+    """The measure of the Results: benchmark/final_reward.py's episodes of the run's final stochastic policy."""
+    (model,) = events_dir(folder).glob("*.cleanrl_model")
+    command = [sys.executable, str(HERE / "final_reward.py"), str(model), "--steps", "0",
+               "--episodes", str(FINAL_EPISODES)]  # fmt: skip
+    proc = subprocess.run(command, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    found = FINAL_LINE.search(proc.stdout)
+    if not found:
+        print(f"final_reward.py failed on {model}: {proc.stderr[-500:]}", flush=True)
+        return {}
+    return {
+        "action_std": float(found[1]),
+        "final_return_50ep": float(found[2]),
+        "final_return_50ep_se": float(found[3]),
+    }
+
+
 def run_one(args: Args, env_id: str, config: str, seed: int) -> dict:
     folder = args.work / f"{env_id}__{config}__{seed}"
     folder.mkdir(parents=True, exist_ok=True)
     command = [sys.executable, str(REPO / "prefppo_continuous.py"), "--env-id", env_id, "--seed", str(seed),
-               "--total-timesteps", str(args.total_timesteps), "--no-cuda", *CONFIGS[config]]  # fmt: skip
+               "--total-timesteps", str(steps_of(args, env_id)), "--no-cuda", "--save-model",
+               *CONFIGS[config]]  # fmt: skip
     # a run that finished while no runner watched it is only collected
     finished = (folder / "log.txt").exists() and "eval: true return" in (folder / "log.txt").read_text()
     if not finished and (folder / "log.txt").exists() and time.time() - (folder / "log.txt").stat().st_mtime < 300:
@@ -133,7 +167,7 @@ def run_one(args: Args, env_id: str, config: str, seed: int) -> dict:
     eval_returns = [v for _, v in logged.get("eval/episodic_return", [])]
     training_returns = [v for _, v in logged.get("charts/training_return", [])] or episode_returns  # older runs
     row = {
-        "env_id": env_id, "config": config, "seed": seed, "total_timesteps": args.total_timesteps,
+        "env_id": env_id, "config": config, "seed": seed, "total_timesteps": steps_of(args, env_id),
         "final_return_last10": np.mean(episode_returns[-10:]), "eval_return_mean": np.mean(eval_returns),
         "eval_return_std": np.std(eval_returns), "training_return_last10": np.mean(training_returns[-10:]),
         "sps": last(logged.get("charts/SPS", [])),
@@ -143,9 +177,11 @@ def run_one(args: Args, env_id: str, config: str, seed: int) -> dict:
         "true_reward_correlation": last(logged.get("reward/true_reward_correlation", [])),
         "command": shlex.join(["python", "prefppo_continuous.py", *command[2:]]),
         "versions": VERSIONS,
+        **final_policy_return(folder),
     }  # fmt: skip
-    print(f"done {env_id} {config} seed={seed}: last10={row['final_return_last10']:.0f} "
-          f"eval={row['eval_return_mean']:.0f} sps={row['sps']:.0f}", flush=True)  # fmt: skip
+    print(f"done {env_id} {config} seed={seed}: 50 episodes={row.get('final_return_50ep', math.nan):.0f} "
+          f"last10={row['final_return_last10']:.0f} eval={row['eval_return_mean']:.0f} sps={row['sps']:.0f}",
+          flush=True)  # fmt: skip
     return row
 
 
@@ -174,6 +210,23 @@ def smoothed(steps, values, at, width):
     return values[window].mean() if window.any() else np.nan
 
 
+def seed_curves(args: Args, rows: list[dict], env_id: str, config: str, tag: str):
+    """Each seed's return against steps, smoothed over 5% of the run, on a common grid: (grid, curves (seeds, 101))."""
+    curves, grid = [], None
+    for r in rows:
+        if r["env_id"] != env_id or r["config"] != config:
+            continue
+        folder = args.work / f"{env_id}__{config}__{r['seed']}"
+        if not (folder / "runs").is_dir():  # the CSV is committed, the work folders are not
+            print(f"not plotted: {folder} has no TensorBoard logs")
+            continue
+        logged = scalars(events_dir(folder))
+        steps, values = np.array(logged.get(tag, logged["charts/episodic_return"])).T
+        grid = np.linspace(0, int(r["total_timesteps"]), 101)
+        curves.append([smoothed(steps, values, g, 0.05 * grid[-1]) for g in grid])
+    return grid, np.array(curves)
+
+
 def plot(args: Args):
     import matplotlib
 
@@ -187,21 +240,9 @@ def plot(args: Args):
         fig, axes = plt.subplots(1, 2, figsize=(11, 4))
         for ax, (tag, ylabel) in zip(axes, panels.items(), strict=True):
             for config in CONFIGS:
-                curves = []
-                for r in rows:
-                    if r["env_id"] != env_id or r["config"] != config:
-                        continue
-                    folder = args.work / f"{env_id}__{config}__{r['seed']}"
-                    if not (folder / "runs").is_dir():  # the CSV is committed, the work folders are not
-                        print(f"not plotted: {folder} has no TensorBoard logs")
-                        continue
-                    logged = scalars(events_dir(folder))
-                    steps, values = np.array(logged.get(tag, logged["charts/episodic_return"])).T
-                    grid = np.linspace(0, int(r["total_timesteps"]), 101)
-                    curves.append([smoothed(steps, values, g, 0.05 * grid[-1]) for g in grid])
-                if not curves:
+                grid, curves = seed_curves(args, rows, env_id, config, tag)
+                if not len(curves):
                     continue
-                curves = np.array(curves)
                 ax.plot(grid, np.nanmean(curves, 0), label=f"{config} ({len(curves)} seeds)")
                 ax.fill_between(grid, np.nanmin(curves, 0), np.nanmax(curves, 0), alpha=0.2)
             ax.set(title=env_id, xlabel="environment steps", ylabel=ylabel)
@@ -213,16 +254,73 @@ def plot(args: Args):
         print(f"wrote {path}")
 
 
+FIG1_CONFIGS = {"env": "RL on the true reward (PPO)", "pref1400": "1400 synthetic labels",
+                "pref700": "700 synthetic labels"}  # fmt: skip
+
+
+def plot_fig1(args: Args):
+    """The paper's Fig. 1 layout: a panel per task, PPO on the true reward and each label budget, the mean over seeds
+    and their min-max band of the true return of the training episodes (standard env): <csv name>.png."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = read_rows(args.csv)
+    tasks = [t for t in PAPER_TASKS if any(r["env_id"] == t for r in rows)]
+    if not tasks:
+        return
+    fig, axes = plt.subplots(2, 4, figsize=(16, 7), squeeze=False)
+    for ax, env_id in zip(axes.flat, PAPER_TASKS, strict=True):
+        ax.set(title=env_id, xlabel="environment steps")
+        for config, label in FIG1_CONFIGS.items():
+            grid, curves = seed_curves(args, rows, env_id, config, "charts/episodic_return")
+            if not len(curves):
+                continue
+            ax.plot(grid, np.nanmean(curves, 0), label=f"{label} ({len(curves)} seeds)")
+            ax.fill_between(grid, np.nanmin(curves, 0), np.nanmax(curves, 0), alpha=0.2)
+        if ax.lines:
+            ax.legend(fontsize=7)
+    axes[0, 0].set_ylabel("true return")
+    axes[1, 0].set_ylabel("true return")
+    fig.tight_layout()
+    path = args.csv.with_suffix(".png")
+    fig.savefig(path, dpi=90)
+    print(f"wrote {path}")
+
+
+@functools.cache
+def random_policy_return(env_id: str) -> float:
+    """Mean true return of the randomly initialised policy (an untrained Agent, seed 1: actions about N(0, 1)) over
+    FINAL_EPISODES standard-env episodes: the floor that a run must stay above."""
+    sys.path.insert(0, str(HERE))
+    import final_reward
+    import gymnasium as gym
+    import torch
+    from gymnasium.wrappers.utils import RunningMeanStd
+
+    torch.manual_seed(1)
+    envs = gym.vector.SyncVectorEnv([final_reward.prefppo.make_env(env_id, 0, False, "random", False)])
+    agent = final_reward.prefppo.Agent(envs)
+    obs_rms = RunningMeanStd(shape=envs.single_observation_space.shape)
+    returns, _ = final_reward.stochastic_return(agent, obs_rms, env_id, FINAL_EPISODES, seed=1)
+    return float(returns.mean())
+
+
 def table(args: Args):
     """Markdown table of the CSV: mean ± std over seeds, and each configuration's ratio to `env` (PPO, true reward)
-    with a 95% percentile-bootstrap interval, seeds resampled within each of the two configurations."""
+    with a 95% percentile-bootstrap interval, seeds resampled within each of the two configurations, and its score
+    (R - R_random) / (R_PPO - R_random), which also reads right where returns are negative (Reacher). The measure is
+    the final stochastic policy's return over 50 standard-env episodes; a CSV from before it has the last 10 training
+    episodes instead."""
     rows = read_rows(args.csv)
+    measure = "final_return_50ep" if rows and all(r.get("final_return_50ep") for r in rows) else "final_return_last10"
     groups = {}
     for r in rows:
         groups.setdefault((r["env_id"], r["config"]), []).append(r)
 
-    def returns(env_id, config):
-        return np.array([float(r["final_return_last10"]) for r in groups.get((env_id, config), [])])
+    def column(group, key):
+        return np.array([float(r.get(key) or "nan") for r in group])
 
     def ratio_interval(ret, ppo):
         if len(ret) < 2 or len(ppo) < 2:
@@ -231,19 +329,30 @@ def table(args: Args):
                           n_resamples=10_000, rng=np.random.default_rng(0)).confidence_interval  # fmt: skip
         return f"{ratio.low:.2f}–{ratio.high:.2f}"
 
-    header = ["env", "config", "seeds", "return, last 10 episodes", "ratio to PPO", "its 95% interval",
-              "eval return (10 ep.)", "training return, last 10", "SPS", "labels", "val. accuracy",
-              "reward corr."]  # fmt: skip
+    measure_name = "return, 50 episodes" if measure == "final_return_50ep" else "return, last 10 episodes"
+    header = ["env", "config", "seeds", "steps", measure_name, "ratio to PPO", "its 95% interval", "score",
+              "eval return (10 ep.)", "ratio", "return, last 10", "action std", "SPS", "SPS ratio", "labels",
+              "val. accuracy", "reward corr."]  # fmt: skip
     lines = ["| " + " | ".join(header) + " |", "|---" * len(header) + "|"]
-    for (env_id, config), group in sorted(groups.items()):
-        values = {k: np.array([float(r[k]) for r in group]) for k in FIELDS[4:13]}
-        ret, ev, ppo = values["final_return_last10"], values["eval_return_mean"], returns(env_id, "env")
-        cells = [env_id, config, len(group), f"{ret.mean():.0f} ± {ret.std():.0f}",
-                 f"{ret.mean() / (ppo.mean() if len(ppo) else np.nan):.2f}",
-                 "–" if config == "env" else ratio_interval(ret, ppo), f"{ev.mean():.0f} ± {ev.std():.0f}",
-                 f"{values['training_return_last10'].mean():.0f}", f"{values['sps'].mean():.0f}",
-                 f"{values['labels_used'].mean():.0f}", f"{values['reward_val_accuracy'].mean():.2f}",
-                 f"{values['true_reward_correlation'].mean():.2f}"]  # fmt: skip
+    order = {env_id: i for i, env_id in enumerate(PAPER_TASKS)}
+    for (env_id, config), group in sorted(groups.items(), key=lambda g: (order.get(g[0][0], 99), g[0])):
+        ppo_group = groups.get((env_id, "env"), [])
+        ret, ppo = column(group, measure), column(ppo_group, measure)
+        ev, ppo_ev = column(group, "eval_return_mean"), column(ppo_group, "eval_return_mean")
+        sps, ppo_sps = column(group, "sps"), column(ppo_group, "sps")
+
+        def ratio(a, b):
+            return f"{a.mean() / b.mean():.2f}" if len(b) and b.mean() else "–"
+
+        floor = random_policy_return(env_id)  # score: 0 for the random initial policy, 1 for PPO
+        score = f"{(ret.mean() - floor) / (ppo.mean() - floor):.2f}" if len(ppo) else "–"
+        cells = [env_id, config, len(group), group[0]["total_timesteps"], f"{ret.mean():.0f} ± {ret.std():.0f}",
+                 ratio(ret, ppo), "–" if config == "env" else ratio_interval(ret, ppo), score,
+                 f"{ev.mean():.0f} ± {ev.std():.0f}", ratio(ev, ppo_ev),
+                 f"{column(group, 'final_return_last10').mean():.0f}", f"{column(group, 'action_std').mean():.2f}",
+                 f"{sps.mean():.0f}", ratio(sps, ppo_sps), f"{column(group, 'labels_used').mean():.0f}",
+                 f"{column(group, 'reward_val_accuracy').mean():.2f}",
+                 f"{column(group, 'true_reward_correlation').mean():.2f}"]  # fmt: skip
         lines.append("| " + " | ".join(str(c) for c in cells) + " |")
     args.csv.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
@@ -260,4 +369,5 @@ if __name__ == "__main__":
                 if row := future.result():
                     append_row(args.csv, row)
     plot(args)
+    plot_fig1(args)
     table(args)

@@ -29,7 +29,7 @@ def test_table_gives_the_ratio_to_ppo_and_its_bootstrap_interval(tmp_path):
         writer.writeheader()
         for (config, seed), value in returns.items():
             row = dict.fromkeys(runner.FIELDS, 0) | {"env_id": "Hopper-v5", "config": config, "seed": seed}
-            writer.writerow(row | {"final_return_last10": value, "command": "python prefppo_continuous.py"})
+            writer.writerow(row | {"final_return_50ep": value, "command": "python prefppo_continuous.py"})
     runner.table(runner.Args(csv=path))
     lines = path.with_suffix(".md").read_text().splitlines()
     header = [c.strip() for c in lines[0].strip("|").split("|")]

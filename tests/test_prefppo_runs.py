@@ -11,11 +11,13 @@ import torch
 from conftest import scalars
 
 from prefppo_continuous import (
-    OracleReward,
+    L2_RANGE,
+    SEGMENT_LENGTH,
+    Args,
     PreferenceDB,
     RewardEnsemble,
     SegmentPool,
-    make_mujoco,
+    make_env,
     oracle_label,
     train_reward_ensemble,
 )
@@ -144,46 +146,77 @@ def test_random_phase_only_diagnostic_is_ppo_on_the_env_reward_after_the_random_
     assert logged["charts/training_return"] == pytest.approx(logged["charts/episodic_return"])
 
 
-def test_reward_model_learns_from_oracle_labels(tmp_path):
-    """Oracle labels on random HalfCheetah rollouts: the ensemble reaches 85% accuracy on fresh pairs."""
-    torch.manual_seed(0)
-    rng = np.random.default_rng(0)
-    env = OracleReward(make_mujoco("HalfCheetah-v5", fixed_horizon=True), fixed_horizon=True)
-    obs_dim, act_dim, length = env.observation_space.shape[0], env.action_space.shape[0], 30
+PAPER_TASKS = ["Hopper-v5", "Walker2d-v5", "HalfCheetah-v5", "Swimmer-v5", "Ant-v5", "Reacher-v5",
+               "InvertedPendulum-v5", "InvertedDoublePendulum-v5"]  # fmt: skip
+
+
+def reward_model_accuracy(
+    env_id, db_path, num_labels=300, fit_input_scale=True, seed=0, epochs=Args.pretrain_epochs, l2_range=L2_RANGE
+):
+    """The script's pre-training on oracle labels of random-policy segments, as a default run does before RL: the
+    default env (standard episodes, absorbing state after a termination), the oracle's reward, the pretrain epochs.
+    Returns the ensemble's accuracy on 2,000 fresh pairs that the oracle does not call equal, and its held-out
+    validation accuracy after each epoch. The README's comparisons: `fit_input_scale=False`, `l2_range=(0.1, 1000)`."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    env = make_env(env_id, 0, False, "", fixed_horizon=False, oracle_reward=True)()
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    length = SEGMENT_LENGTH[env.spec.name]
     pool = SegmentPool(10, length)
-    obs, _ = env.reset(seed=0)
-    for _ in range(10):
-        rollout = {"obs": [], "actions": [], "rewards": [], "ends": []}
+    obs, _ = env.reset(seed=seed)
+    for _ in range(5):
+        rollout = {"obs": [], "actions": [], "rewards": [], "ends": [], "terminations": []}
         for _ in range(2048):
-            action = rng.uniform(-1, 1, act_dim)
+            # the initial policy's actions, N(0, 1), as the env executes them
+            action = np.clip(rng.normal(size=act_dim), env.unwrapped.action_space.low, env.unwrapped.action_space.high)
             rollout["obs"].append(obs), rollout["actions"].append(action)
             obs, reward, terminated, truncated, _ = env.step(action)
             rollout["rewards"].append(reward), rollout["ends"].append(terminated or truncated)
+            rollout["terminations"].append(terminated)
             if terminated or truncated:
                 obs, _ = env.reset()
-        columns = [torch.tensor(np.array(v), dtype=torch.float32).unsqueeze(1) for v in rollout.values()]
-        pool.add(*columns[:3], torch.zeros(2048, 1, 0), columns[3])  # no simulator states: no human teacher
+        columns = {k: torch.tensor(np.array(v), dtype=torch.float32).unsqueeze(1) for k, v in rollout.items()}
+        pool.add(columns["obs"], columns["actions"], columns["rewards"], torch.zeros(2048, 1, 0), columns["ends"],
+                 columns["terminations"])  # fmt: skip
 
-    num_labels = 300
     ensemble = RewardEnsemble(obs_dim, act_dim, ensemble_size=3, dropout=0.0)
+    if fit_input_scale:
+        ensemble.fit_input_scale(*pool.steps())
     optimizer = torch.optim.Adam(ensemble.parameters(), lr=3e-4)
-    l2_coef = torch.full((3,), 1e-3)
-    db = PreferenceDB(str(tmp_path / "preferences.sqlite"), length, obs_dim, act_dim, 3)
+    l2_coef = torch.full((3,), Args.reward_l2)
+    db = PreferenceDB(str(db_path), length, obs_dim, act_dim, 3)
     seg_obs, seg_actions, seg_rewards, _ = pool.sample_pairs(num_labels)
     db.add(seg_obs, seg_actions, oracle_label(seg_rewards.sum(-1)), seg_rewards.sum(-1))
     val_accuracies = []
-    for _ in range(100):
+    for _ in range(epochs):  # --pretrain-epochs
         l2_coef, _, _, val_accuracy = train_reward_ensemble(
-            ensemble, optimizer, db, l2_coef, math.ceil(num_labels / 64), 64, 0.1, "cpu"
+            ensemble,
+            optimizer,
+            db,
+            l2_coef,
+            math.ceil(num_labels / 64),
+            64,
+            0.1,
+            "cpu",
+            l2_bounds=tuple(Args.reward_l2 * f for f in l2_range),
         )
         val_accuracies.append(val_accuracy.mean().item())
 
-    seg_obs, seg_actions, seg_rewards, _ = pool.sample_pairs(1000)
+    seg_obs, seg_actions, seg_rewards, _ = pool.sample_pairs(2000)
     mu = oracle_label(seg_rewards.sum(-1))
     ensemble.eval()
     with torch.no_grad():
         predicted = ensemble.segment_returns(seg_obs, seg_actions).mean(0)
     decided = mu != 0.5
     accuracy = ((predicted[:, 0] > predicted[:, 1]).float() == mu)[decided].float().mean().item()
+    return accuracy, val_accuracies
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("env_id", PAPER_TASKS)
+def test_reward_model_learns_from_oracle_labels_on_every_task(tmp_path, env_id):
+    """300 oracle labels on random-policy segments: the ensemble ranks 85% of fresh pairs as the oracle does, on every
+    task of the paper's Fig. 1. Fails on Reacher without the input standardisation (0.6x there, see the README)."""
+    accuracy, val_accuracies = reward_model_accuracy(env_id, tmp_path / "preferences.sqlite")
     assert accuracy >= 0.85, accuracy
     assert np.mean(val_accuracies[-10:]) > np.mean(val_accuracies[:3])  # the held-out accuracy it logs improves too

@@ -95,11 +95,12 @@ def test_adaptive_l2_moves_the_right_way():
     # within its bounds: a member stuck above the band stops at the top, one below it at the bottom
     bounded = adapt_l2(torch.tensor([1e-2, 1e-4, 1e-3]), train, val, bounds=(1e-4, 1e-2))
     assert bounded.tolist() == pytest.approx([1e-2, 1e-4, 1e-3])
-    # the default range around --reward-l2 1e-3 lets a healthy member's L2 rise to HalfCheetah's 0.5, not to where
-    # it flattened Hopper members (342 and beyond)
+    # the default range around --reward-l2 1e-3, on standardised inputs: up to 0.01, not to the 0.19 and more at
+    # which 200 pre-training epochs left Reacher's reward model at 0.83 accuracy (0.89 with 0.01, README)
     default = tuple(f * Args.reward_l2 for f in L2_RANGE)
-    assert adapt_l2(torch.tensor([0.5]), train[:1], val[:1], bounds=default).item() == pytest.approx(0.55)
-    assert adapt_l2(torch.tensor([342.0]), train[:1], val[:1], bounds=default).item() < 342.0
+    assert adapt_l2(torch.tensor([0.005]), train[:1], val[:1], bounds=default).item() == pytest.approx(0.0055)
+    assert adapt_l2(torch.tensor([0.0095]), train[:1], val[:1], bounds=default).item() == pytest.approx(0.01)
+    assert adapt_l2(torch.tensor([1.05e-4]), train[:1], val[1:2], bounds=default).item() == pytest.approx(1e-4)
 
 
 def test_l2_takes_a_full_step_only_after_an_epoch_of_pairs(tmp_path):
@@ -318,6 +319,54 @@ def test_default_segment_length_follows_the_table():
     args = Args(env_id="HalfCheetah-v5")
     check_args(args)
     assert args.segment_length == 30
-    args = Args(env_id="InvertedPendulum-v5")  # not in the table: 1.5 s of 0.04 s steps
+    args = Args(env_id="InvertedPendulum-v5")  # rl-teacher's 15 steps
     check_args(args)
-    assert args.segment_length == 38
+    assert args.segment_length == 15
+    args = Args(env_id="Pusher-v5")  # not in the table: 1.5 s of 0.05 s steps
+    check_args(args)
+    assert args.segment_length == 30
+
+
+def test_reward_model_inputs_are_standardised_once_by_the_pool_ignoring_the_absorbing_state():
+    """fit_input_scale: each input dimension at mean 0 and std 1 over the steps it was given, NaN (absorbing) steps
+    left out, a constant dimension kept as it is; the scale is then part of the model, saved and restored with it."""
+    torch.manual_seed(0)
+    obs = torch.randn(500, 3) * torch.tensor([9.0, 0.1, 0.0]) + torch.tensor([1.0, -2.0, 5.0])  # dim 2 constant
+    actions = torch.rand(500, 1) * 2 - 1
+    with_absorbing = torch.cat([obs, torch.full((20, 3), math.nan)])
+    ensemble = RewardEnsemble(3, 1, ensemble_size=2, dropout=0.0)
+    ensemble.fit_input_scale(with_absorbing, torch.cat([actions, torch.full((20, 1), math.nan)]))
+    standardised = (torch.cat([obs, actions], -1) - ensemble.input_mean) / ensemble.input_std
+    assert standardised.mean(0).tolist() == pytest.approx([0.0] * 4, abs=1e-5)
+    assert standardised[:, [0, 1, 3]].std(0).tolist() == pytest.approx([1.0] * 3, rel=1e-5)
+    assert ensemble.input_std[2] == 1.0 and ensemble.input_mean[2] == 5.0  # constant: shifted, not blown up
+    # the model sees the standardised inputs: the same as an unscaled copy fed them by hand
+    plain = RewardEnsemble(3, 1, ensemble_size=2, dropout=0.0)
+    plain.load_state_dict({k: v for k, v in ensemble.state_dict().items() if not k.startswith("input_")}, strict=False)
+    x = standardised[:, :3], standardised[:, 3:]
+    assert torch.allclose(ensemble.member_rewards(obs, actions), plain.member_rewards(*x), atol=1e-5)
+    restored = RewardEnsemble(3, 1, ensemble_size=2, dropout=0.0)
+    restored.load_state_dict(ensemble.state_dict())  # a checkpoint, for --resume
+    assert torch.equal(restored.input_mean, ensemble.input_mean) and torch.equal(restored.input_std, ensemble.input_std)
+
+
+def test_pendulum_oracles_pay_what_a_rater_sees():
+    """InvertedPendulum: the env's 1 a step less the pole's squared tilt; InvertedDoublePendulum: the env's reward and
+    10 x the tip's height above 1 m (rl-teacher's rewards, TEACHER_REWARD)."""
+    env = OracleReward(make_mujoco("InvertedPendulum-v5", fixed_horizon=False), fixed_horizon=False, oracle_reward=True)
+    rewards = {}
+    for tilt in (0.0, 0.1):
+        env.reset(seed=0)
+        sim = env.unwrapped
+        sim.set_state(np.array([0.0, tilt]), np.zeros(2))
+        _, rewards[tilt], terminated, _, _ = env.step(np.zeros(1))
+        assert not terminated
+        assert rewards[tilt] == pytest.approx(1.0 - sim.data.qpos[1] ** 2)
+    assert rewards[0.1] < rewards[0.0] - 0.005  # the tilted pole is worse
+    env = OracleReward(make_mujoco("InvertedDoublePendulum-v5", False), fixed_horizon=False, oracle_reward=True)
+    env.reset(seed=0)
+    _, reward, _, _, info = env.step(np.zeros(1))
+    tip_height = env.unwrapped.data.site_xpos[0, 2]
+    env_reward = info["reward_survive"] + info["distance_penalty"] + info["velocity_penalty"]  # info's are negative
+    assert 1.0 < tip_height < 1.3
+    assert reward == pytest.approx(env_reward + 10 * (tip_height - 1))
