@@ -9,8 +9,10 @@ A run already in the CSV is not run again, so the same command resumes an interr
 """
 
 import csv
+import fcntl
 import functools
 import importlib.metadata
+import json
 import math
 import os
 import re
@@ -67,7 +69,7 @@ CONFIGS = {
 # this script's PPO on the true reward has settled (README, Results).
 PAPER_TASKS = ["Hopper-v5", "Walker2d-v5", "HalfCheetah-v5", "Swimmer-v5", "Ant-v5", "Reacher-v5",
                "InvertedPendulum-v5", "InvertedDoublePendulum-v5"]  # fmt: skip
-STEPS = {"Reacher-v5": 1_000_000, "InvertedPendulum-v5": 1_000_000, "InvertedDoublePendulum-v5": 1_000_000}
+STEPS = {"Reacher-v5": 500_000, "InvertedPendulum-v5": 200_000, "InvertedDoublePendulum-v5": 500_000}
 FIELDS = ["env_id", "config", "seed", "total_timesteps", "final_return_last10", "eval_return_mean", "eval_return_std",
           "training_return_last10", "sps", "wall_time_s", "labels_used", "reward_val_accuracy",
           "true_reward_correlation", "command", "versions", "final_return_50ep", "final_return_50ep_se",
@@ -98,6 +100,28 @@ class Args:
     """one folder per run: its log and TensorBoard events"""
     plot_only: bool = False
     """redraw the plots from what is there, run nothing"""
+    script_flags: str = ""
+    """more flags for every run, after the config's (a tiny grid: "--num-steps 512 --num-labels 10")"""
+
+    # Slurm: the grid as one array job, a task per run, and a job that collects it when all tasks have ended
+    slurm: bool = False
+    """submit the runs not yet in the CSV to Slurm (`sbatch --array`) instead of running them here"""
+    slurm_template: Path = HERE / "prefppo.slurm_template"
+    """the sbatch script each task runs, with {{placeholders}}: copy it and edit the copy for your cluster"""
+    partition: str | None = None
+    """Slurm partition (None: the cluster's default)"""
+    time: str = "01:00:00"
+    """Slurm time limit per task (one 1M-step run: 20-40 minutes on one core)"""
+    account: str | None = None
+    """Slurm account to charge (None: your default)"""
+    cpus_per_task: int = 1
+    """cores per task; each run uses one thread"""
+    collect: bool = False
+    """gather the submitted grids' finished tasks into the CSV, the table and the figures; list the failed ones"""
+    task: int | None = None
+    """(set by the Slurm job) run task number TASK of --tasks-file"""
+    tasks_file: Path | None = None
+    """(set by the Slurm job) a submitted grid's tasks.json"""
 
 
 def scalars(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
@@ -148,7 +172,7 @@ def run_one(args: Args, env_id: str, config: str, seed: int) -> dict:
     folder.mkdir(parents=True, exist_ok=True)
     command = [sys.executable, str(REPO / "prefppo_continuous.py"), "--env-id", env_id, "--seed", str(seed),
                "--total-timesteps", str(steps_of(args, env_id)), "--no-cuda", "--save-model",
-               *CONFIGS[config]]  # fmt: skip
+               *CONFIGS[config], *shlex.split(args.script_flags)]  # fmt: skip
     # a run that finished while no runner watched it is only collected
     finished = (folder / "log.txt").exists() and "eval: true return" in (folder / "log.txt").read_text()
     if not finished and (folder / "log.txt").exists() and time.time() - (folder / "log.txt").stat().st_mtime < 300:
@@ -202,6 +226,137 @@ def append_row(path: Path, row: dict):
         if new:
             writer.writeheader()
         writer.writerow({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in row.items()})
+
+
+def append_new_rows(path: Path, rows: list[dict]) -> int:
+    """Appends the rows whose (env, config, seed) the CSV lacks, holding a lock on it: two collectors that run at once
+    write each row once. Returns how many were written."""
+    with open(path.with_name(path.name + ".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        have = {(r["env_id"], r["config"], str(r["seed"])) for r in read_rows(path)}
+        new = [r for r in rows if (r["env_id"], r["config"], str(r["seed"])) not in have]
+        for row in new:
+            append_row(path, row)
+        return len(new)
+
+
+# ---- Slurm: `--slurm` submits, each task runs `--task`, `--collect` gathers (after the array job, or by hand) ----
+def slurm(command: list[str]) -> str:
+    proc = subprocess.run(command, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"error: {shlex.join(command)} failed: {proc.stderr.strip()}")
+    return proc.stdout.strip()
+
+
+def sbatch_options(args: Args) -> list[str]:
+    options = [f"--time={args.time}", f"--cpus-per-task={args.cpus_per_task}"]
+    return options + [f"--{name}={value}" for name in ("partition", "account") if (value := getattr(args, name))]
+
+
+def submissions(args: Args) -> list[tuple[Path, dict]]:
+    """Every grid submitted from this work folder: its folder and its tasks.json."""
+    return [(f.parent, json.loads(f.read_text())) for f in sorted((args.work / "slurm").glob("*/tasks.json"))]
+
+
+def task_states(job_ids: list[str]) -> dict[str, str]:
+    """Slurm's state of each array task ("<job>_<index>"): squeue for the ones queued or running, sacct for the
+    ended ones where the cluster keeps accounting (where it does not, a task that left no row failed)."""
+    if not job_ids:
+        return {}
+    jobs = ",".join(job_ids)
+    states = {}
+    ended = subprocess.run(["sacct", "-n", "-X", "-P", "-j", jobs, "-o", "JobID,State"], capture_output=True, text=True)
+    queued = subprocess.run(["squeue", "-h", "-r", "-j", jobs, "-o", "%i %T"], capture_output=True, text=True)
+    for line in ended.stdout.splitlines() if ended.returncode == 0 else []:
+        task, state = line.split("|")[:2]
+        states[task] = state.split()[0]
+    for line in queued.stdout.splitlines() if queued.returncode == 0 else []:
+        task, state = line.split()
+        states[task] = state
+    return states
+
+
+def collect(args: Args) -> list[tuple[str, str, int]]:
+    """Rows of the submitted grids' finished tasks into the CSV; prints the tasks still queued or running and the
+    failed ones with the last lines of their logs. Returns the (env, config, seed) still queued or running."""
+    grids = submissions(args)
+    states = task_states([grid["job_id"] for _, grid in grids if grid.get("job_id")])
+    rows, waiting, failed = [], [], []
+    for folder, grid in grids:
+        for index, (env_id, config, seed) in enumerate(grid["tasks"]):
+            result = args.work / f"{env_id}__{config}__{seed}" / "row.json"
+            state = states.get(f"{grid.get('job_id')}_{index}", "ENDED")
+            if result.exists():
+                rows.append(json.loads(result.read_text()))
+            elif state in ("PENDING", "RUNNING", "CONFIGURING", "COMPLETING", "REQUEUED", "SUSPENDED"):
+                waiting.append((env_id, config, seed))
+            else:
+                failed.append((env_id, config, seed, state, folder / f"task_{index}.out"))
+    written = append_new_rows(args.csv, rows)
+    print(f"collected {written} new rows into {args.csv}; {len(waiting)} tasks queued or running", flush=True)
+    done = {(r["env_id"], r["config"], int(r["seed"])) for r in read_rows(args.csv)}
+    for env_id, config, seed, state, log in failed:
+        if (env_id, config, int(seed)) in done:
+            continue  # an earlier submission's failure, run again since
+        run_log = args.work / f"{env_id}__{config}__{seed}" / "log.txt"
+        tail = "".join(
+            (run_log if run_log.exists() else log).read_text().splitlines(keepends=True)[-5:]
+            if run_log.exists() or log.exists()
+            else ["(no log)"]
+        )
+        print(f"FAILED {env_id} {config} seed={seed} ({state}); the same --slurm command submits it again:\n{tail}")
+    return waiting
+
+
+def submit(args: Args, grid: list[tuple[str, str, int]]):
+    """One `sbatch --array` job, a task per run, and a collect job that starts when every task has ended."""
+    if not grid:
+        print("nothing to submit: every run of the grid is in the CSV or queued")
+        return
+    folder = args.work / "slurm" / time.strftime("%Y%m%d-%H%M%S")
+    folder.mkdir(parents=True)
+    runner = {"csv": str(args.csv), "work": str(args.work), "script_flags": args.script_flags}
+    if args.total_timesteps:
+        runner["total_timesteps"] = args.total_timesteps
+    tasks_file = folder / "tasks.json"
+    tasks_file.write_text(json.dumps({"tasks": grid, "runner": runner}))
+    task_command = [sys.executable, str(HERE / "run.py"), "--task", "$SLURM_ARRAY_TASK_ID", "--tasks-file",
+                    str(tasks_file)]  # fmt: skip
+    fills = {
+        "job_name": "prefppo-grid",
+        "array": f"0-{len(grid) - 1}",
+        "output": str(folder / "task_%a.out"),
+        "options": "\n".join(f"#SBATCH {option}" for option in sbatch_options(args)),
+        "repo": str(REPO),
+        "command": shlex.join(task_command).replace("'$SLURM_ARRAY_TASK_ID'", '"$SLURM_ARRAY_TASK_ID"'),
+    }
+    script = args.slurm_template.read_text()
+    for name, value in fills.items():
+        script = script.replace("{{" + name + "}}", value)
+    (folder / "grid.sbatch").write_text(script)
+    job_id = slurm(["sbatch", "--parsable", str(folder / "grid.sbatch")]).split(";")[0]
+    tasks_file.write_text(json.dumps({"tasks": grid, "runner": runner, "job_id": job_id}))
+    collect_command = [sys.executable, str(HERE / "run.py"), "--collect", "--csv", str(args.csv), "--work",
+                       str(args.work)]  # fmt: skip
+    collect_id = slurm(["sbatch", "--parsable", f"--dependency=afterany:{job_id}", "--job-name=prefppo-collect",
+                        f"--output={folder / 'collect.out'}", *sbatch_options(args), "--wrap",
+                        shlex.join(collect_command)]).split(";")[0]  # fmt: skip
+    print(f"submitted {len(grid)} runs as array job {job_id} ({folder / 'grid.sbatch'}), collected by job "
+          f"{collect_id} when they have ended; by hand: python benchmark/run.py --collect --csv {args.csv} --work "
+          f"{args.work}")  # fmt: skip
+
+
+def run_task(args: Args):
+    """One task of a submitted grid: its run, then its row next to it (row.json), for --collect."""
+    grid = json.loads(args.tasks_file.read_text())
+    env_id, config, seed = grid["tasks"][args.task]
+    runner = Args(**{**grid["runner"], "csv": Path(grid["runner"]["csv"]), "work": Path(grid["runner"]["work"])})
+    row = run_one(runner, env_id, config, seed)
+    if not row:
+        raise SystemExit(f"error: the run {env_id} {config} seed={seed} failed, see its log.txt")
+    result = runner.work / f"{env_id}__{config}__{seed}" / "row.json"
+    result.with_suffix(".tmp").write_text(json.dumps(row))
+    os.replace(result.with_suffix(".tmp"), result)
 
 
 def smoothed(steps, values, at, width):
@@ -360,11 +515,18 @@ def table(args: Args):
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
-    if not args.plot_only:
+    if args.task is not None:
+        run_task(args)
+        sys.exit()
+    waiting = collect(args) if args.slurm or args.collect else []
+    if not args.plot_only and not args.collect:
         done = {(r["env_id"], r["config"], int(r["seed"])) for r in read_rows(args.csv)}
-        grid = [(s, c, e) for s in args.seeds for e in args.envs for c in args.configs if (e, c, s) not in done]
+        grid = [(e, c, s) for s in args.seeds for e in args.envs for c in args.configs if (e, c, s) not in done]
+        if args.slurm:
+            submit(args, [run for run in grid if run not in waiting])
+            sys.exit()
         with ThreadPoolExecutor(args.jobs) as pool:
-            futures = [pool.submit(run_one, args, env_id, config, seed) for seed, config, env_id in grid]
+            futures = [pool.submit(run_one, args, env_id, config, seed) for env_id, config, seed in grid]
             for future in as_completed(futures):
                 if row := future.result():
                     append_row(args.csv, row)
