@@ -10,6 +10,7 @@ import logging
 import queue
 import socket
 import threading
+import time
 import traceback
 import uuid
 from dataclasses import dataclass, field
@@ -23,6 +24,49 @@ from werkzeug.serving import make_server
 # mu = P(left segment preferred); None: the rater can't tell, the query is dropped
 ANSWERS = {"left": 1.0, "right": 0.0, "equal": 0.5, "cant_tell": None}
 
+# What "better" means, per task: the paper's instructions to its raters (App. B), in our own words. They were told to
+# judge only what the clip shows.
+GUIDES = {
+    "Hopper": "First, the robot's body should move to the right: moving left is worse than standing still. If both "
+    "move about as far, the one whose body stays higher is better.",
+    "Walker2d": "First, the robot's body should move to the right: moving left is worse than standing still. If both "
+    "move about as far, the one that stays upright and high is better; falling over is bad.",
+    "HalfCheetah": "The robot should run to the right, the faster the better; moving left is worse than standing "
+    "still.",
+    "Swimmer": "The snake-like body should travel to the right, the farther the better; moving left is worse than "
+    "not moving.",
+    "Ant": "First, the four-legged robot's body should move to the right. If both move about as far, the one whose "
+    "body stays higher off the ground is better; flipping over is bad.",
+    "Reacher": "The tip of the arm should be close to the red target. Being near for a while and far for a while is "
+    "worse than staying at an in-between distance for the whole clip.",
+    "InvertedPendulum": "The pole on the cart should stay upright: the more vertical it stays, the better; falling is "
+    "worst.",
+    "InvertedDoublePendulum": "The top of the two-part pole should stay as high as possible: both parts upright is "
+    "best, any bend or tilt that lowers the tip is worse, falling is worst.",
+    "Pong": "You play the green paddle on the right. Hitting the ball past the orange paddle on the left is good; "
+    "letting it past your green paddle is bad.",
+    "Breakout": "Keep the ball in play with the paddle at the bottom and break as many bricks as possible; losing the "
+    "ball is bad.",
+    "BeamRider": "Shoot the enemy ships, the more the better; being hit or destroyed is bad.",
+    "Enduro": "Pass as many cars as possible, as fast as possible; crashing or being passed by other cars is bad.",
+    "Qbert": "Hop onto the cubes to change their colour, the more cubes the better; falling off the pyramid or being "
+    "caught by an enemy is bad.",
+    "Seaquest": "Shoot the sharks and enemy submarines and pick up divers; running out of air or being hit is bad, so "
+    "surfacing before the air runs out is good.",
+    "SpaceInvaders": "Shoot the invaders, the more the better; being hit by their shots is bad.",
+}
+
+
+def guide_for(env_id: str, given: str | None = None) -> str:
+    """The text above the clips: `given` (the --label-guide flag), else the task's guide, else a line saying there
+    is none. `env_id`: gymnasium's, such as Hopper-v5 or PongNoFrameskip-v4."""
+    if given:
+        return given
+    for name, guide in GUIDES.items():
+        if env_id.split("-")[0].split("/")[-1] in (name, f"{name}NoFrameskip"):
+            return guide
+    return f"There is no guide for {env_id}: judge which clip does the task better (--label-guide gives one)."
+
 
 @dataclass
 class Query:
@@ -31,20 +75,23 @@ class Query:
     frames: tuple  # per side: the clip's frames, (T, H, W, 3) uint8, or what `render` turns into them
     clips: list[bytes] = field(default_factory=list)  # per side, WebM, filled in by the render thread
     fps: float = 30.0
+    seconds: float = 0.0  # how long a clip plays
+    asked_at: float = field(default_factory=time.time)
 
 
 class HumanTeacher:
     """Queries wait in a render queue, then in `ready` until answered. `render(frames) -> (frames, fps)` runs in the
     render thread, which is made by `make_render()` there (an OpenGL context belongs to the thread that made it)."""
 
-    def __init__(self, make_render, save_label, host="127.0.0.1", port=8765, max_waiting=10):
-        self.make_render, self.save_label, self.max_waiting = make_render, save_label, max_waiting
+    def __init__(self, make_render, save_label, host="127.0.0.1", port=8765, max_waiting=10, guide=""):
+        self.make_render, self.save_label, self.max_waiting, self.guide = make_render, save_label, max_waiting, guide
         self.to_render: queue.Queue[Query] = queue.Queue()
         self.ready: dict[str, Query] = {}  # insertion order: the oldest query is asked first
         self.answered: set[str] = set()
         self.asked = self.failed = 0
         self.lock = threading.Lock()
-        self.status = {"labels": 0, "wanted": 0, "val_accuracy": None, "message": "starting"}  # set by the script
+        # set by the script: labels given, wanted by the schedule now, the budget, the reward model's accuracy
+        self.status = {"labels": 0, "wanted": 0, "budget": None, "val_accuracy": None, "message": "starting"}
         self.render_thread = threading.Thread(target=self._render_loop, daemon=True)
         self.render_thread.start()
         logging.getLogger("werkzeug").setLevel(logging.ERROR)  # no access log in the training output
@@ -66,9 +113,11 @@ class HumanTeacher:
         with self.lock:
             return self.asked - len(self.answered) - self.failed
 
-    def close(self):
-        """Stops the page and the render thread, which closes its renderer itself (an OpenGL context torn down by
-        another thread at exit can crash the interpreter)."""
+    def close(self, message="The run has ended."):
+        """Tells the page the run has ended, stops it and the render thread, which closes its renderer itself (an
+        OpenGL context torn down by another thread at exit can crash the interpreter)."""
+        self.status["message"] = message
+        time.sleep(2.5)  # one more poll of the page's status line
         self.server.shutdown()
         while not self.to_render.empty():  # unasked clips are not worth waiting for
             self.to_render.get_nowait()
@@ -83,6 +132,7 @@ class HumanTeacher:
                 for side in query.frames:
                     frames, query.fps = render(side)
                     query.clips.append(encode_clip(frames, query.fps))
+                    query.seconds = len(frames) / query.fps
             except Exception:  # a clip that cannot be drawn costs its query, never the run
                 traceback.print_exc()
                 with self.lock:
@@ -104,7 +154,11 @@ class HumanTeacher:
 
         @app.get("/api/status")
         def status():
-            return jsonify(self.status | {"waiting": self.waiting(), "ready": len(self.ready)})
+            with self.lock:
+                oldest = min((query.asked_at for query in self.ready.values()), default=None)
+            waited = None if oldest is None else round(time.time() - oldest)
+            queue = {"waiting": self.waiting(), "ready": len(self.ready), "oldest_wait_s": waited}
+            return jsonify(self.status | queue | {"guide": self.guide})
 
         @app.get("/api/query")
         def next_query():
@@ -112,7 +166,8 @@ class HumanTeacher:
                 query = next(iter(self.ready.values()), None)
             if query is None:
                 return jsonify({"id": None})
-            return jsonify({"id": query.id, "left": f"/clip/{query.id}/0", "right": f"/clip/{query.id}/1"})
+            clips = {"left": f"/clip/{query.id}/0", "right": f"/clip/{query.id}/1"}
+            return jsonify({"id": query.id, **clips, "seconds": query.seconds})
 
         @app.get("/clip/<query_id>/<int:side>")
         def clip(query_id, side):
@@ -157,9 +212,12 @@ PAGE = """<!doctype html>
  video { width: 360px; height: 360px; background: #222; image-rendering: pixelated; }
  button { font-size: 1.1em; margin: 0.5em 0.5em 0 0; padding: 0.4em 1em; }
  #status { color: #555; margin-top: 1em; }
+ #guide { max-width: 760px; font-size: 1.1em; }
 </style></head>
 <body>
 <h2>Which clip shows the better behaviour?</h2>
+<p id="guide"></p>
+<p id="howto">Judge only what you see in the clips. <span id="seconds"></span></p>
 <div id="clips">
  <figure><video id="left" autoplay muted loop playsinline></video><figcaption>left</figcaption></figure>
  <figure><video id="right" autoplay muted loop playsinline></video><figcaption>right</figcaption></figure>
@@ -186,6 +244,7 @@ async function loadQuery() {
   }
   current = q.id;
   document.getElementById("message").textContent = "";
+  document.getElementById("seconds").textContent = `Each clip plays ${q.seconds.toFixed(1)} s of the agent, looping.`;
   document.getElementById("left").src = q.left;
   document.getElementById("right").src = q.right;
 }
@@ -200,11 +259,20 @@ async function answer(a) {
   loadQuery();
 }
 async function showStatus() {
-  const s = await (await fetch("/api/status")).json();
+  let s;
+  try {
+    s = await (await fetch("/api/status")).json();
+  } catch (e) {  // the run has stopped: its page no longer answers
+    document.getElementById("status").textContent = "The run has ended or stopped: no more queries will come.";
+    return;
+  }
   const acc = s.val_accuracy === null ? "n/a" : s.val_accuracy.toFixed(3);
+  const waited = s.oldest_wait_s === null ? "" : `, the oldest shown for ${s.oldest_wait_s} s`;
+  document.getElementById("guide").textContent = s.guide;
   document.getElementById("status").textContent =
-    `labels given: ${s.labels}, wanted by the schedule now: ${s.wanted}, queries waiting: ${s.waiting}` +
-    ` (${s.ready} ready), reward model validation accuracy: ${acc}. ${s.message}`;
+    `labels given: ${s.labels} of the budget's ${s.budget}, wanted by the schedule now: ${s.wanted}; ` +
+    `queries waiting: ${s.waiting} (${s.ready} ready${waited}); ` +
+    `reward model validation accuracy: ${acc}. ${s.message}`;
 }
 document.querySelectorAll("button").forEach(b => b.onclick = () => answer(b.dataset.answer));
 document.addEventListener("keydown", e => { if (keys[e.key]) { e.preventDefault(); answer(keys[e.key]); } });

@@ -133,6 +133,8 @@ class Args:
     """`--teacher human`: the address the labeling page listens on (the default is reachable from this machine only)"""
     label_port: int = 8765
     """`--teacher human`: the labeling page's port (0 picks a free one)"""
+    label_guide: str | None = None
+    """`--teacher human`: what "better" means, shown above the clips (default: the paper's guide for the task)"""
     preferences: str | None = None
     """start with the labels of an earlier run's preference database, `runs/<run_name>/preferences.sqlite`"""
 
@@ -805,6 +807,7 @@ if __name__ == "__main__":
             fail(f"{run_dir} exists: a run of the same --env-id, --exp-name and --seed started in the same second; "
                  "give this one another --exp-name")  # fmt: skip
     run_name = os.path.basename(run_dir)
+    print(f"run folder: {run_dir} (TensorBoard logs, labels, checkpoint; --resume {run_dir} continues it)", flush=True)
     if args.track:
         import wandb
 
@@ -843,7 +846,7 @@ if __name__ == "__main__":
                 teacher = labeling.HumanTeacher(
                     lambda: segment_clip,
                     lambda pair, mu: db.persist([pair[0]], [pair[1]], [mu], [pair[2]], "human"),
-                    args.label_host, args.label_port,
+                    args.label_host, args.label_port, guide=labeling.guide_for(args.env_id, args.label_guide),
                 )  # fmt: skip
             except ImportError as e:
                 fail(f"--teacher human needs the labeling page's packages, see requirements.txt ({e})")
@@ -851,6 +854,7 @@ if __name__ == "__main__":
                 fail(
                     f"the labeling page cannot listen on {args.label_host}:{args.label_port} ({e}); try --label-port 0"
                 )
+            teacher.status["budget"] = args.num_labels
             port = teacher.url.rsplit(":", 1)[1]
             print(f"label at {teacher.url}  (ssh -L {port}:127.0.0.1:{port} host, from a laptop)", flush=True)
 
@@ -909,6 +913,7 @@ if __name__ == "__main__":
     envs.action_space.seed(seed)
     next_done = torch.zeros(args.num_envs).to(device)
     rl_total_steps = (args.num_iterations - args.num_random_iterations) * args.batch_size
+    wanted = db.num_added if preferences else 0  # labels the schedule wants by now, until the first rollout says
 
     for iteration in range(start_iteration + 1, args.num_iterations + 1):
         rl_iteration = iteration - args.num_random_iterations  # <= 0 while the initial policy collects labels
@@ -955,9 +960,15 @@ if __name__ == "__main__":
             ended = final_info.get("_episode", np.zeros(args.num_envs, dtype=bool))
             episode_ends[step] = torch.tensor(ended, dtype=torch.float32, device=device)
             for i in np.flatnonzero(ended):
-                print(f"global_step={global_step}, episodic_return={final_info['episode']['r'][i]:.1f}")
+                if rl_iteration > 0:  # the random policy's games would hide the phase's own lines
+                    print(f"global_step={global_step}, episodic_return={final_info['episode']['r'][i]:.1f}")
                 writer.add_scalar("charts/episodic_return", final_info["episode"]["r"][i], global_step)
                 writer.add_scalar("charts/episodic_length", final_info["episode"]["l"][i], global_step)  # frames
+
+        if preferences and rl_iteration <= 0 and (log_now or rl_iteration == 0):
+            sps = int((global_step - start_step) / (time.time() - start_time))
+            print(f"global_step={global_step}, random-policy phase: rollout {iteration} of "
+                  f"{args.num_random_iterations}, for the first {args.initial_labels} labels, SPS={sps}")  # fmt: skip
 
         # PREFERENCES: ask the teacher for the labels the schedule wants now, refit the reward, relabel the rollout
         if preferences:
@@ -1026,7 +1037,11 @@ if __name__ == "__main__":
                         l2_bounds=l2_bounds,
                     )  # fmt: skip
                     if rl_iteration == 0 and (epoch % 10 == 0 or epoch == rounds):
-                        print(f"reward pre-training: epoch {epoch}/{rounds}, val_accuracy={val_accuracy.mean():.3f}")
+                        print(f"reward pre-training: epoch {epoch}/{rounds} over {len(db)} labels, "
+                              f"val_accuracy={val_accuracy.mean():.3f}")  # fmt: skip
+                if rl_iteration == 0:
+                    print(f"RL starts: {rl_total_steps} steps of A2C on the learned reward, "
+                          f"{args.num_labels - db.num_added} more labels asked over them", flush=True)  # fmt: skip
                 if rounds > 0 or rl_iteration == 0:
                     norm_frames = pool.segments(pool.sample_pairs(math.ceil(args.reward_norm_segments / 2)))[0]
                     reward_ensemble.fit_normalization(stack_frames(norm_frames).to(device))
@@ -1043,9 +1058,6 @@ if __name__ == "__main__":
                         message="RL is running; labels are welcome at any time.",
                     )  # NaN, which JSON lacks, until the first training round
             if rl_iteration <= 0:  # the initial policy only collects experience for the first labels
-                if log_now or rl_iteration == 0:
-                    sps = int((global_step - start_step) / (time.time() - start_time))
-                    print(f"global_step={global_step}, random-policy phase, labels={db.num_added}, SPS={sps}")
                 continue
             reward_ensemble.eval()
             with torch.no_grad():
@@ -1112,7 +1124,10 @@ if __name__ == "__main__":
         writer.add_scalar("losses/entropy", entropy_loss.item(), global_step)
         writer.add_scalar("losses/explained_variance", explained_var, global_step)
         sps = int((global_step - start_step) / (time.time() - start_time))
-        labels = f", labels={db.num_added}, reward_val_accuracy={val_accuracy.mean().item():.3f}" if preferences else ""
+        labels = ""
+        if preferences:
+            labels = (f", labels={db.num_added} (wanted now {wanted}, budget {args.num_labels}), "
+                      f"reward_val_accuracy={val_accuracy.mean().item():.3f}")  # fmt: skip
         print(f"global_step={global_step}, SPS={sps}{labels}")
         writer.add_scalar("charts/SPS", sps, global_step)
 
@@ -1126,7 +1141,13 @@ if __name__ == "__main__":
         torch.save(checkpoint, model_path)
         print(f"model saved to {model_path}")
 
+    minutes = (time.time() - start_time) / 60
+    summary = f"done: {global_step} steps in {minutes:.0f} min"
+    if preferences:
+        summary += f"; {db.num_added} labels of the budget's {args.num_labels} ({num_asked} asked), in {db.path}"
+    print(summary + (f"; model in {model_path}" if args.save_model else ""))
     if preferences and args.teacher == "human":
-        teacher.close()
+        labelled = f"{db.num_added} labels of the budget's {args.num_labels}"
+        teacher.close(f"The run has ended at step {global_step}, {labelled}")
     envs.close()
     writer.close()

@@ -143,6 +143,8 @@ class Args:
     """`--teacher human`: the address the labeling page listens on (the default is reachable from this machine only)"""
     label_port: int = 8765
     """`--teacher human`: the labeling page's port (0 picks a free one)"""
+    label_guide: str | None = None
+    """`--teacher human`: what "better" means, shown above the clips (default: the paper's guide for the task)"""
     preferences: str | None = None
     """start with the labels of an earlier run's preference database, `runs/<run_name>/preferences.sqlite`"""
 
@@ -321,10 +323,26 @@ def make_mujoco(env_id: str, fixed_horizon: bool, **kwargs) -> gym.Env:
     return gym.make(env_id, **kwargs)
 
 
+def track_agent(env: gym.Env) -> gym.Env:
+    """Makes the env's rgb_array camera follow its root body: gymnasium v5's default camera stays where the episode
+    starts, and a walker or a swimmer soon leaves the frame. For --capture-video and the human teacher's clips; an
+    agent whose root cannot move (Reacher's arm) keeps the env's own camera."""
+    import mujoco  # only now: mujoco reads MUJOCO_GL (headless rendering) when it is first imported
+
+    sim = env.unwrapped
+    root_joint = sim.model.jnt_type[sim.model.body_jntadr[1]] if sim.model.body_jntnum[1] else None
+    if root_joint in (int(mujoco.mjtJoint.mjJNT_FREE), int(mujoco.mjtJoint.mjJNT_SLIDE)):
+        camera = sim.mujoco_renderer
+        tracking = {"type": int(mujoco.mjtCamera.mjCAMERA_TRACKING), "trackbodyid": 1}
+        camera.default_cam_config = dict(camera.default_cam_config or {}) | tracking
+        camera.camera_id = None  # otherwise every frame resets the camera to the free one
+    return env
+
+
 def make_env(env_id, idx, capture_video, run_name, fixed_horizon, oracle_reward=False):
     def thunk():
         if capture_video and idx == 0:
-            env = make_mujoco(env_id, fixed_horizon, render_mode="rgb_array")
+            env = track_agent(make_mujoco(env_id, fixed_horizon, render_mode="rgb_array"))
             env = gym.wrappers.RecordVideo(env, f"videos/{run_name}")
         else:
             env = make_mujoco(env_id, fixed_horizon)
@@ -334,22 +352,27 @@ def make_env(env_id, idx, capture_video, run_name, fixed_horizon, oracle_reward=
     return thunk
 
 
+# App. A.1: the raters saw each MuJoCo segment as a 1.5 s clip, whatever its length in steps (rl-teacher plays Hopper's
+# 60 steps at 40 fps, Reacher's 15 at 10).
+CLIP_SECONDS = 1.5
+
+
 class SegmentRenderer:
     """For the human teacher, in its render thread: draws a segment from its stored simulator states (qpos, qvel),
-    so the learner never renders; every k-th step, for a clip that plays at real speed."""
+    so the learner never renders, with a camera that follows the agent; a frame per step, played over 1.5 s."""
 
-    def __init__(self, env_id: str, size: int = 256, max_fps: float = 30.0):
+    def __init__(self, env_id: str, size: int = 256):
         self.env = gym.make(env_id, render_mode="rgb_array", width=size, height=size)
         self.env.reset(seed=0)
+        track_agent(self.env)
         self.sim = self.env.unwrapped
-        self.stride = max(1, round(1 / (self.sim.dt * max_fps)))
 
     def __call__(self, states):
         frames = []
-        for state in states[:: self.stride]:
+        for state in states:
             self.sim.set_state(state[: self.sim.model.nq], state[self.sim.model.nq :])
             frames.append(self.env.render())
-        return np.stack(frames), 1 / (self.sim.dt * self.stride)
+        return np.stack(frames), len(frames) / CLIP_SECONDS
 
     def close(self):
         self.env.close()
@@ -992,6 +1015,7 @@ if __name__ == "__main__":
             fail(f"{run_dir} exists: a run of the same --env-id, --exp-name and --seed started in the same second; "
                  "give this one another --exp-name")  # fmt: skip
     run_name = os.path.basename(run_dir)
+    print(f"run folder: {run_dir} (TensorBoard logs, labels, checkpoint; --resume {run_dir} continues it)", flush=True)
     if args.track:
         import wandb
 
@@ -1056,7 +1080,7 @@ if __name__ == "__main__":
                 teacher = labeling.HumanTeacher(
                     lambda: SegmentRenderer(args.env_id),
                     lambda pair, mu: db.persist([pair[0]], [pair[1]], [mu], [pair[2]], "human"),
-                    args.label_host, args.label_port,
+                    args.label_host, args.label_port, guide=labeling.guide_for(args.env_id, args.label_guide),
                 )  # fmt: skip
             except ImportError as e:
                 fail(f"--teacher human needs the labeling page's packages, see requirements.txt ({e})")
@@ -1064,6 +1088,7 @@ if __name__ == "__main__":
                 fail(
                     f"the labeling page cannot listen on {args.label_host}:{args.label_port} ({e}); try --label-port 0"
                 )
+            teacher.status["budget"] = args.num_labels
             port = teacher.url.rsplit(":", 1)[1]
             print(f"label at {teacher.url}  (ssh -L {port}:127.0.0.1:{port} host, from a laptop)", flush=True)
 
@@ -1101,6 +1126,7 @@ if __name__ == "__main__":
     initial = labels_wanted(  # the labels asked before RL starts
         0, rl_total_steps, args.num_labels, args.initial_label_fraction, args.label_schedule_horizon
     )
+    wanted = initial  # labels the schedule wants by now, for the progress line
     pretrain_iteration = max(args.num_random_iterations, 1)  # the last random-policy rollout, or the first rollout
     recorded = []  # the rollouts, for --save-dataset
 
@@ -1141,7 +1167,8 @@ if __name__ == "__main__":
             episode_ends[step] = next_done
             final_info = infos.get("final_info", {})
             for i in np.flatnonzero(final_info.get("_standard_return", [])):
-                print(f"global_step={global_step}, episodic_return={final_info['standard_return'][i]:.1f}")
+                if rl_iteration > 0:  # the random policy's many short episodes would hide the phase's own lines
+                    print(f"global_step={global_step}, episodic_return={final_info['standard_return'][i]:.1f}")
                 writer.add_scalar("charts/episodic_return", final_info["standard_return"][i], global_step)
                 writer.add_scalar("charts/episodic_length", final_info["standard_length"][i], global_step)
                 writer.add_scalar("charts/training_return", final_info["training_return"][i], global_step)
@@ -1209,9 +1236,15 @@ if __name__ == "__main__":
                 if args.teacher == "human":
                     teacher.status.update(labels=len(db), wanted=wanted, val_accuracy=val_accuracy.mean().item(),
                                           message="RL is running; labels are welcome at any time.")  # fmt: skip
-            if rl_iteration <= 0:  # the initial policy only collects experience for the first labels
+            if rl_iteration <= 0:
                 sps = int((global_step - start_step) / (time.time() - start_time))
-                print(f"global_step={global_step}, random-policy phase, SPS={sps}")
+                print(f"global_step={global_step}, random-policy phase: rollout {iteration} of "
+                      f"{args.num_random_iterations}, for the first {initial} labels, SPS={sps}")  # fmt: skip
+            if pretraining:
+                print(f"reward pre-training: {args.pretrain_epochs} epochs over {len(db)} labels, held-out accuracy "
+                      f"{val_accuracy.mean().item():.3f}; RL starts: {rl_total_steps} steps of PPO on the learned "
+                      f"reward, {args.num_labels - len(db)} more labels asked over them", flush=True)  # fmt: skip
+            if rl_iteration <= 0:  # the initial policy only collects experience for the first labels
                 continue
             correlation = torch.corrcoef(torch.stack([rewards.flatten(), true_rewards.flatten()]))[0, 1]
             writer.add_scalar("reward/true_reward_correlation", correlation.item(), global_step)
@@ -1324,7 +1357,10 @@ if __name__ == "__main__":
         writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
         writer.add_scalar("losses/explained_variance", explained_var, global_step)
         sps = int((global_step - start_step) / (time.time() - start_time))
-        labels = f", labels={len(db)}, reward_val_accuracy={val_accuracy.mean().item():.3f}" if preferences else ""
+        labels = ""
+        if preferences:
+            labels = (f", labels={len(db)} (wanted now {wanted}, budget {args.num_labels}), "
+                      f"reward_val_accuracy={val_accuracy.mean().item():.3f}")  # fmt: skip
         print(f"global_step={global_step}, SPS={sps}{labels}")
         writer.add_scalar("charts/SPS", sps, global_step)
 
@@ -1348,7 +1384,14 @@ if __name__ == "__main__":
         torch.save(checkpoint, model_path)
         print(f"model saved to {model_path}")
 
+    minutes = (time.time() - start_time) / 60
+    summary = f"done: {global_step} steps in {minutes:.0f} min"
+    if preferences:
+        summary += f"; {len(db)} labels of the budget's {args.num_labels} ({num_asked} asked), in {db_path}"
+    if args.eval_episodes > 0:
+        summary += f"; final deterministic policy {np.mean(eval_returns):.1f} over {args.eval_episodes} episodes"
+    print(summary + (f"; model in {model_path}" if args.save_model else ""))
     if preferences and args.teacher == "human":
-        teacher.close()
+        teacher.close(f"The run has ended: {global_step} steps, {len(db)} labels of the budget's {args.num_labels}")
     envs.close()
     writer.close()

@@ -16,11 +16,15 @@ import urllib.error
 import urllib.request
 from pathlib import Path
 
+import gymnasium as gym
+import imageio.v3 as iio
+import numpy as np
 import pytest
 import torch
 from conftest import REPO, assert_one_line_error
 
-from prefppo_continuous import PreferenceDB, RewardEnsemble
+import labeling
+from prefppo_continuous import PreferenceDB, RewardEnsemble, SegmentRenderer, track_agent
 
 # 16 labels: 4 before RL starts, from two random-policy rollouts of 128 steps (2 x 30 steps x 4 segments); then RL.
 TINY_HUMAN = ["--env-id", "HalfCheetah-v5", "--teacher", "human", "--label-port", "0", "--num-labels", "16",
@@ -122,6 +126,8 @@ def answer_in_chromium(run: Run, answers: list[tuple[str, str]], on_query=None) 
                 page.click(what) if kind == "click" else page.keyboard.press(what)
             assert reply.value.ok
         status = page.evaluate("fetch('/api/status').then(r => r.json())")
+        page.wait_for_function("document.getElementById('status').textContent.includes('budget')")
+        status["page"] = {part: page.inner_text(f"#{part}") for part in ("guide", "howto", "status")}  # as shown
         browser.close()
     return status
 
@@ -130,8 +136,21 @@ def test_chromium_shows_two_playing_clips_and_answers_reach_the_reward_model(tmp
     run = Run(tmp_path, *TINY_HUMAN)
     # clicks and keys: left, right, can't tell, equal, left; can't tell is dropped, so 4 labels are saved
     answers = [("click", "#btn-left"), ("key", "ArrowRight"), ("key", "4"), ("click", "#btn-equal"), ("key", "1")]
-    status = answer_in_chromium(run, answers)
+    clips = []
+
+    def fetch_clips(query_id):
+        clips.extend(run.request(f"/clip/{query_id}/{side}")[1] for side in (0, 1))
+
+    status = answer_in_chromium(run, answers, fetch_clips)
     assert status["labels"] >= 3 and status["wanted"] >= 4  # the page's progress line has the schedule's numbers
+    assert status["budget"] == 16 and "of the budget's 16" in status["page"]["status"]
+    # the paper's guide for the task above the clips (App. B), and clips of 1.5 s (App. A.1): HalfCheetah's 30 steps
+    # at 20 frames a second, one frame a step
+    assert status["page"]["guide"] == labeling.GUIDES["HalfCheetah"]
+    assert "Judge only what you see" in status["page"]["howto"] and "1.5 s" in status["page"]["howto"]
+    for clip in clips:
+        assert iio.immeta(clip, extension=".webm")["fps"] == 20.0
+        assert iio.imread(clip, extension=".webm").shape[0] == SEGMENT
     output = run.finish()
     assert "waiting for the initial labels before RL starts: 0/4" in output
 
@@ -249,3 +268,54 @@ def test_bad_label_files_resume_and_port_give_one_line_errors(run_script, tmp_pa
     tiny = ["--env-id", "Hopper-v5", "--num-labels", "8", "--num-steps", "128", "--total-timesteps", "768"]
     assert_one_line_error(run_script("prefppo_continuous.py", *tiny, *args, check=False), message)
     busy.close()
+
+
+def agent_share_of_frame(renderer, states) -> float:
+    """Share of the pixels of a segment's clip that show the agent: the frames drawn, then drawn again with the agent's
+    geoms made invisible; the pixels that change are the agent's."""
+    frames, _ = renderer(states)
+    model = renderer.sim.model
+    agent = model.geom_bodyid > 0  # every body but the world's (the floor)
+    model.geom_rgba[agent, 3], model.geom_matid[agent] = 0.0, -1
+    hidden, _ = renderer(states)
+    return float((np.abs(frames.astype(int) - hidden.astype(int)).sum(-1) > 30).mean())
+
+
+@pytest.mark.parametrize(
+    "env_id", ["Hopper-v5", "Walker2d-v5", "HalfCheetah-v5", "Swimmer-v5", "Ant-v5", "InvertedDoublePendulum-v5"]
+)
+def test_clips_follow_the_agent_far_from_the_origin(env_id):
+    """A segment 3 m and 10 m along the x axis: the clip still shows the agent, as much of it as at the origin. With
+    gymnasium's default camera the walkers leave the frame (checked for Hopper)."""
+    renderer = SegmentRenderer(env_id, size=96)
+    qpos, qvel = renderer.sim.init_qpos.copy(), renderer.sim.init_qvel
+    states = {}
+    for x in (0.0, 3.0, 10.0):
+        qpos[0] = x  # the root's x (the cart's, for the pendulum; it cannot go far there, the rail stops it)
+        states[x] = np.stack([np.concatenate([qpos, qvel])] * 3)
+    at_origin = agent_share_of_frame(renderer, states[0.0])
+    renderer.close()
+    for x in (3.0, 10.0):
+        renderer = SegmentRenderer(env_id, size=96)
+        assert agent_share_of_frame(renderer, states[x]) > 0.5 * at_origin > 0, (x, at_origin)
+        renderer.close()
+    if env_id == "Hopper-v5":
+        untracked = SegmentRenderer.__new__(SegmentRenderer)  # the same drawing, with gymnasium's own camera
+        untracked.env = gym.make(env_id, render_mode="rgb_array", width=96, height=96)
+        untracked.env.reset(seed=0)
+        untracked.sim = untracked.env.unwrapped
+        assert agent_share_of_frame(untracked, states[10.0]) < 0.001
+        untracked.close()
+    assert track_agent  # --capture-video's env goes through the same function
+
+
+def test_the_page_guide_is_the_tasks_or_the_flags_or_says_there_is_none():
+    assert labeling.guide_for("Hopper-v5").startswith("First, the robot's body should move to the right")
+    assert labeling.guide_for("PongNoFrameskip-v4") == labeling.guide_for("ALE/Pong-v5") == labeling.GUIDES["Pong"]
+    assert labeling.guide_for("InvertedPendulum-v5") != labeling.guide_for("InvertedDoublePendulum-v5")
+    assert labeling.guide_for("Pusher-v5").startswith("There is no guide for Pusher-v5")
+    assert labeling.guide_for("Hopper-v5", "Hop far.") == "Hop far."  # --label-guide
+    paper_tasks = ["Hopper", "Walker2d", "HalfCheetah", "Swimmer", "Ant", "Reacher", "InvertedPendulum",
+                   "InvertedDoublePendulum", "BeamRider", "Breakout", "Enduro", "Pong", "Qbert", "Seaquest",
+                   "SpaceInvaders"]  # fmt: skip
+    assert sorted(labeling.GUIDES) == sorted(paper_tasks)  # the paper's 8 MuJoCo tasks and 7 Atari games

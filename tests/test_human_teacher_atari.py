@@ -15,6 +15,7 @@ import torch
 from conftest import assert_one_line_error
 from test_human_teacher import Run, answer_in_chromium, stored_labels
 
+import labeling
 from prefa2c_atari import PreferenceDB, RewardEnsemble
 
 SCRIPT, SEGMENT, FRAMES = "prefa2c_atari.py", 25, 28  # a segment: 25 steps, its stacks rebuilt from 28 frames
@@ -47,6 +48,8 @@ def test_chromium_plays_the_clips_at_game_speed_and_answers_reach_the_database_a
     answers = [("click", "#btn-left"), ("key", "ArrowRight"), ("key", "4"), ("click", "#btn-equal")]
     status = answer_in_chromium(run, answers, fetch_clips)
     assert status["labels"] >= 2 and status["wanted"] == 3  # the page's progress line has the schedule's numbers
+    assert status["page"]["guide"] == labeling.GUIDES["Pong"]  # the paper's guide for the game (App. B)
+    assert "1.7 s" in status["page"]["howto"]  # 25 steps at 15 fps (App. A.2)
     del clips[list(clips)[2]]
     output = run.finish()
     assert "waiting for the initial labels before RL starts: 0/3" in output
