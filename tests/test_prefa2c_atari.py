@@ -262,7 +262,12 @@ def test_preference_run_logs_and_saves(run_script, tmp_path):
                 "losses/value_loss", "losses/policy_loss", "losses/entropy"]:  # fmt: skip
         assert tag in logged, tag
     assert logged["reward/labels"][0] == 4 and logged["reward/labels"][-1] == 10  # 4 before RL, all by the end
-    assert "SPS=" in proc.stdout and "random-policy phase" in proc.stdout
+    # the console tells the run's story, in order, as the MuJoCo script's does
+    story = [f"run folder: runs/{run_dir.name}", "random-policy phase: rollout", "for the first 4 labels",
+             "reward pre-training: epoch 3/3 over 4 labels", "RL starts:", "(wanted now", "budget 10)",
+             "done: 2000 steps", "10 labels of the budget's 10"]  # fmt: skip
+    positions = [proc.stdout.find(line) for line in story]
+    assert -1 not in positions and positions == sorted(positions), (positions, proc.stdout[-3000:])
     checkpoint = torch.load(next(run_dir.glob("*.cleanrl_model")), weights_only=False)
     assert "agent" in checkpoint and "reward_ensemble" in checkpoint and checkpoint["bootstrap_counts"].shape == (8, 3)
     # every label is on disk, the oracle's with the returns it judged by; the last 8 were trained on

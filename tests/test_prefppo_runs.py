@@ -30,9 +30,15 @@ TINY = ["--total-timesteps", "3072", "--num-steps", "512", "--num-minibatches", 
     "env_id, flags", [("Hopper-v5", []), ("HalfCheetah-v5", []), ("Hopper-v5", ["--fixed-horizon"])]
 )
 def test_preference_run_logs_and_saves(run_script, tmp_path, env_id, flags):
-    run_script("prefppo_continuous.py", "--env-id", env_id, *TINY, "--num-labels", "12", "--pretrain-epochs", "5",
-               "--save-model", *flags)  # fmt: skip
+    proc = run_script("prefppo_continuous.py", "--env-id", env_id, *TINY, "--num-labels", "12",
+                      "--pretrain-epochs", "5", "--save-model", *flags)  # fmt: skip
     (run_dir,) = (tmp_path / "runs").iterdir()
+    # the console tells the run's story, in order: where it lives, the random policy, pre-training, RL, the end
+    story = [f"run folder: runs/{run_dir.name}", "random-policy phase: rollout 1 of 1, for the first 3 labels",
+             "reward pre-training: 5 epochs over 3 labels", "RL starts: 2560 steps of PPO",
+             "labels=12 (wanted now 12, budget 12)", "done: 3072 steps", "12 labels of the budget's 12"]  # fmt: skip
+    positions = [proc.stdout.find(line) for line in story]
+    assert -1 not in positions and positions == sorted(positions), (positions, proc.stdout[-3000:])
     logged = scalars(run_dir)
     for tag in ["charts/episodic_return", "charts/training_return", "charts/learned_return", "charts/SPS",
                 "reward/labels", "reward/train_loss",
