@@ -258,19 +258,15 @@ def check_args(args: Args) -> None:
 # ---------------------------------------------------------------------------------------------------------------
 # Environment
 # ---------------------------------------------------------------------------------------------------------------
-# What the oracle sees of the task, per step: rl-teacher's rewards (rl_teacher/envs.py, by one of the paper's authors)
-# without control costs, which a rater cannot see. Arguments: the MuJoCo env, the step's info and the env's reward.
+# What the oracle judges by, per step: the standard env's reward, control costs included. rl-teacher dropped them (a
+# rater cannot see a torque), but a rater does see a limb thrash, and a policy paid nothing for it thrashes: on
+# Reacher, whose control cost is most of a random arm's reward, PrefPPO ended below the random policy (README). Added
+# for the pendulums: rl-teacher's terms for what a rater sees of a balancing pole (rl_teacher/envs.py).
 TEACHER_REWARD = {
-    "Hopper": lambda sim, info, reward: info["reward_forward"],
-    "Walker2d": lambda sim, info, reward: info["reward_forward"],
-    "Ant": lambda sim, info, reward: info["reward_forward"],
-    "HalfCheetah": lambda sim, info, reward: info["reward_forward"],
-    "Swimmer": lambda sim, info, reward: info["reward_forward"],
-    "Reacher": lambda sim, info, reward: info["reward_dist"],
-    # the env pays 1 for every step the pole stays up; its tilt, which a rater sees, grades the steps that stay up
-    "InvertedPendulum": lambda sim, info, reward: reward - sim.data.qpos[1] ** 2,
-    # the env's reward, and the height of the tip above the 1 m at which the episode ends, which a rater sees
-    "InvertedDoublePendulum": lambda sim, info, reward: reward + 10 * (sim.data.site_xpos[0, 2] - 1),
+    # the pole's tilt grades the steps that stay up, which the env pays 1 each
+    "InvertedPendulum": lambda sim: -(sim.data.qpos[1] ** 2),
+    # the height of the tip above the 1 m at which the episode ends
+    "InvertedDoublePendulum": lambda sim: 10 * (sim.data.site_xpos[0, 2] - 1),
 }
 
 
@@ -283,7 +279,8 @@ class OracleReward(gym.Wrapper):
     def __init__(self, env: gym.Env, fixed_horizon: bool, oracle_reward: bool = False):
         super().__init__(env)
         self.fixed_horizon = fixed_horizon
-        self.teacher_reward = TEACHER_REWARD.get(env.spec.name) if fixed_horizon or oracle_reward else None
+        self.oracle_reward = fixed_horizon or oracle_reward
+        self.visible_terms = TEACHER_REWARD.get(env.spec.name, lambda sim: 0.0)
         # the bonus of the envs that end when unhealthy (Hopper, Walker2d, Ant); the pendulums' reward includes theirs
         self.healthy_reward = env.unwrapped._healthy_reward if hasattr(env.unwrapped, "is_healthy") else 0.0
 
@@ -300,10 +297,10 @@ class OracleReward(gym.Wrapper):
             self.standard_return += float(reward)
             self.standard_length += 1
             self.standard_done = terminated or not healthy
-        if self.teacher_reward is not None:
-            # instead of termination, a state where the standard env would have ended costs its healthy bonus
-            alive_bonus = self.healthy_reward if healthy else -self.healthy_reward
-            reward = self.teacher_reward(self.env.unwrapped, info, float(reward)) + alive_bonus
+        if self.oracle_reward:
+            # instead of termination, a state where the standard env would have ended costs its healthy bonus (the
+            # env pays 0 there, the oracle -1, so that falling is worse than the absorbing state's 0 after it)
+            reward = float(reward) + self.visible_terms(self.env.unwrapped) - (0.0 if healthy else self.healthy_reward)
         self.training_return += float(reward)
         if self.fixed_horizon:
             terminated = False

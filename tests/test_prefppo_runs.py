@@ -218,11 +218,17 @@ def reward_model_accuracy(
     return accuracy, val_accuracies
 
 
+# Reacher's and Ant's oracle pays their control cost (a random arm's is most of its reward), a second function to
+# learn, of the actions: 300 labels reach 0.67-0.70 and 0.83-0.86 there; their paper budgets 1400 and 700 (README).
+TEST_LABELS = {"Reacher-v5": 1400, "Ant-v5": 700}
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("env_id", PAPER_TASKS)
 def test_reward_model_learns_from_oracle_labels_on_every_task(tmp_path, env_id):
-    """300 oracle labels on random-policy segments: the ensemble ranks 85% of fresh pairs as the oracle does, on every
-    task of the paper's Fig. 1. Fails on Reacher without the input standardisation (0.6x there, see the README)."""
-    accuracy, val_accuracies = reward_model_accuracy(env_id, tmp_path / "preferences.sqlite")
+    """300 oracle labels on random-policy segments (Reacher 1400, Ant 700): the ensemble ranks 85% of fresh pairs as
+    the oracle does, on every task of the paper's Fig. 1. Without the input standardisation Reacher fails (README)."""
+    num_labels = TEST_LABELS.get(env_id, 300)
+    accuracy, val_accuracies = reward_model_accuracy(env_id, tmp_path / "preferences.sqlite", num_labels)
     assert accuracy >= 0.85, accuracy
     assert np.mean(val_accuracies[-10:]) > np.mean(val_accuracies[:3])  # the held-out accuracy it logs improves too

@@ -261,9 +261,9 @@ def test_training_env_never_terminates_and_reports_the_standard_return():
     for t, action in enumerate(actions):
         _, reward, terminated, truncated, info = env.step(action)
         fixed_return += reward
-        # the oracle's Hopper reward: forward progress, no control cost, +1 while healthy, -1 where it would have ended
+        # the oracle's Hopper reward: forward progress, the control cost, +1 while healthy, -1 where it would have ended
         healthy_term = 1.0 if env.unwrapped.is_healthy else -1.0
-        assert reward == pytest.approx(info["reward_forward"] + healthy_term)
+        assert reward == pytest.approx(info["reward_forward"] + info["reward_ctrl"] + healthy_term)
         assert not terminated
         assert truncated == (t == 999)
     fixed_info = info
@@ -292,7 +292,9 @@ def test_by_default_the_learner_sees_the_standard_termination_and_the_oracles_re
         _, reward, terminated, truncated, info = env.step(action)
         steps += 1
         healthy_term = 1.0 if env.unwrapped.is_healthy else -1.0  # unhealthy only on the step that ends the episode
-        assert reward == pytest.approx(info["reward_forward"] + healthy_term)
+        assert info["reward_ctrl"] < 0 and reward == pytest.approx(
+            info["reward_forward"] + info["reward_ctrl"] + healthy_term
+        )
         assert terminated == (not env.unwrapped.is_healthy)
         if terminated or truncated:
             break
@@ -370,3 +372,22 @@ def test_pendulum_oracles_pay_what_a_rater_sees():
     env_reward = info["reward_survive"] + info["distance_penalty"] + info["velocity_penalty"]  # info's are negative
     assert 1.0 < tip_height < 1.3
     assert reward == pytest.approx(env_reward + 10 * (tip_height - 1))
+
+
+@pytest.mark.parametrize("env_id", ["Reacher-v5", "Ant-v5", "HalfCheetah-v5"])
+def test_the_oracle_pays_the_standard_reward_control_cost_included(env_id):
+    """Stepped like the standard env with the same actions, the oracle pays what it pays, control cost included (a
+    rater sees a limb thrash); on Reacher that cost is most of a random arm's reward."""
+    oracle = OracleReward(make_mujoco(env_id, fixed_horizon=False), fixed_horizon=False, oracle_reward=True)
+    standard = gym.make(env_id)
+    oracle.reset(seed=0), standard.reset(seed=0)
+    control_costs, oracle_rewards = [], []
+    for action in np.random.default_rng(0).uniform(-1, 1, (40, *standard.action_space.shape)):
+        _, reward, terminated, _, info = oracle.step(action)
+        _, standard_reward, *_ = standard.step(action)
+        if terminated:
+            break
+        assert reward == pytest.approx(standard_reward, abs=1e-9)
+        control_costs.append(info["reward_ctrl"]), oracle_rewards.append(reward)
+    if env_id == "Reacher-v5":
+        assert sum(control_costs) < 0.5 * sum(oracle_rewards) < 0
