@@ -101,7 +101,7 @@ class Args:
     plot_only: bool = False
     """redraw the plots from what is there, run nothing"""
     script_flags: str = ""
-    """more flags for every run, after the config's (a tiny grid: "--num-steps 512 --num-labels 10")"""
+    """more flags for every run, after the config's, given with `=`: --script-flags='--num-steps 512 --num-labels 10'"""
 
     # Slurm: the grid as one array job, a task per run, and a job that collects it when all tasks have ended
     slurm: bool = False

@@ -5,7 +5,10 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+torch.set_num_threads(1)  # each pytest-xdist worker one core (the subprocesses get OMP_NUM_THREADS=1): more collapse
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -185,9 +185,10 @@ TINY = tiny()
 
 def test_diverse_queries_and_a_skipping_teacher_run(run_script, tmp_path):
     # Hopper, whose typical segment return is positive (the healthy bonus): on HalfCheetah a random policy's is near 0,
-    # of either sign, and a threshold <= 0 skips nothing (B-Pref's rule)
+    # of either sign, and a threshold <= 0 skips nothing (B-Pref's rule). Half the typical return: a random Hopper's
+    # 60-step segment falls within about 20 steps and earns 0 after, so at 1x nearly every pair is skipped
     run_script("prefppo_continuous.py", *tiny("Hopper-v5"), "--num-labels", "12", "--query-selection", "diverse",
-               "--teacher", "skip", "--teacher-skip", "1")  # fmt: skip
+               "--teacher", "skip", "--teacher-skip", "0.5")  # fmt: skip
     logged = scalars(next((tmp_path / "runs").iterdir()))
     assert logged["reward/queries"][-1] == 12  # the whole budget is asked ...
     assert 0 < logged["reward/labels"][-1] < 12  # ... and the skipped ones are not in D
@@ -313,7 +314,8 @@ def test_offline_labels_pretrain_the_reward_before_the_first_rollout(run_script,
     assert logged["reward/labels"][0] >= 6 and logged["reward/labels"][-1] == 12
     preferences = stored_preferences(run_dir)
     dataset_obs = torch.tensor(np.load(path)["observations"])
-    in_dataset = [(dataset_obs == seg[0]).all(1).any().item() for seg in preferences.obs.flatten(0, 1)]
+    # a segment from the dataset has its first two steps there (an online one may start at the same reset state)
+    in_dataset = [all((dataset_obs == obs).all(1).any() for obs in seg[:2]) for seg in preferences.obs.flatten(0, 1)]
     assert all(in_dataset[:12]) and not any(in_dataset[12:])  # the first 6 pairs were cut from the dataset, no more
     assert preferences.anchor_returns.isnan().all()  # no anchors unless asked for
 
