@@ -436,6 +436,9 @@ def plot_fig1(args: Args):
             ax.fill_between(grid, np.nanmin(curves, 0), np.nanmax(curves, 0), alpha=0.2)
         if ax.lines:
             ax.legend(fontsize=7)
+        else:
+            ax.text(0.5, 0.5, "not run yet", ha="center", va="center", transform=ax.transAxes, color="grey")
+            ax.set(xticks=[], yticks=[])
     axes[0, 0].set_ylabel("true return")
     axes[1, 0].set_ylabel("true return")
     fig.tight_layout()
