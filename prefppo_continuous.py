@@ -694,8 +694,8 @@ class SegmentPool:
 
     def steps(self):
         """Every step of the pool: raw obs (n, D) and executed actions (n, A)."""
-        raw_obs = torch.cat([rollout[0].flatten(0, 1) for rollout in self.rollouts])
-        actions = torch.cat([rollout[1].flatten(0, 1) for rollout in self.rollouts])
+        raw_obs = torch.cat([obs.flatten(0, 1) for obs, *_ in self.rollouts])
+        actions = torch.cat([executed.flatten(0, 1) for _, executed, *_ in self.rollouts])
         return raw_obs, actions
 
     def sample_segments(self, num: int):
@@ -1174,6 +1174,11 @@ if __name__ == "__main__":
         if args.save_dataset:
             recorded.append([x.cpu().clone() for x in (raw_obs, executed_actions, true_rewards, episode_ends)])
 
+        if preferences and rl_iteration <= 0:
+            sps = int((global_step - start_step) / (time.time() - start_time))
+            print(f"global_step={global_step}, random-policy phase: rollout {iteration} of "
+                  f"{args.num_random_iterations}, for the first {initial} labels, SPS={sps}")  # fmt: skip
+
         # PREFERENCES: ask the teacher for the labels the schedule wants now, refit the reward, relabel the rollout
         if preferences:
             pool.add(raw_obs, executed_actions, true_rewards, sim_states, episode_ends, terminations)
@@ -1233,10 +1238,6 @@ if __name__ == "__main__":
                 if args.teacher == "human":
                     teacher.status.update(labels=len(db), wanted=wanted, val_accuracy=val_accuracy.mean().item(),
                                           message="RL is running; labels are welcome at any time.")  # fmt: skip
-            if rl_iteration <= 0:
-                sps = int((global_step - start_step) / (time.time() - start_time))
-                print(f"global_step={global_step}, random-policy phase: rollout {iteration} of "
-                      f"{args.num_random_iterations}, for the first {initial} labels, SPS={sps}")  # fmt: skip
             if pretraining:
                 print(f"reward pre-training: {args.pretrain_epochs} epochs over {len(db)} labels, held-out accuracy "
                       f"{val_accuracy.mean().item():.3f}; RL starts: {rl_total_steps} steps of PPO on the learned "

@@ -299,11 +299,8 @@ def collect(args: Args) -> list[tuple[str, str, int]]:
         if (env_id, config, int(seed)) in done:
             continue  # an earlier submission's failure, run again since
         run_log = args.work / f"{env_id}__{config}__{seed}" / "log.txt"
-        tail = "".join(
-            (run_log if run_log.exists() else log).read_text().splitlines(keepends=True)[-5:]
-            if run_log.exists() or log.exists()
-            else ["(no log)"]
-        )
+        log = run_log if run_log.exists() else log  # the run's own log, else Slurm's output of the task
+        tail = "".join(log.read_text().splitlines(keepends=True)[-5:]) if log.exists() else "(no log)"
         print(f"FAILED {env_id} {config} seed={seed} ({state}); the same --slurm command submits it again:\n{tail}")
     return waiting
 

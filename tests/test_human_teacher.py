@@ -24,7 +24,7 @@ import torch
 from conftest import REPO, assert_one_line_error
 
 import labeling
-from prefppo_continuous import PreferenceDB, RewardEnsemble, SegmentRenderer, track_agent
+from prefppo_continuous import PreferenceDB, RewardEnsemble, SegmentRenderer, make_env
 
 # 16 labels: 4 before RL starts, from two random-policy rollouts of 128 steps (2 x 30 steps x 4 segments); then RL.
 TINY_HUMAN = ["--env-id", "HalfCheetah-v5", "--teacher", "human", "--label-port", "0", "--num-labels", "16",
@@ -284,7 +284,7 @@ def agent_share_of_frame(renderer, states) -> float:
 @pytest.mark.parametrize(
     "env_id", ["Hopper-v5", "Walker2d-v5", "HalfCheetah-v5", "Swimmer-v5", "Ant-v5", "InvertedDoublePendulum-v5"]
 )
-def test_clips_follow_the_agent_far_from_the_origin(env_id):
+def test_clips_follow_the_agent_far_from_the_origin(env_id, tmp_path, monkeypatch):
     """A segment 3 m and 10 m along the x axis: the clip still shows the agent, as much of it as at the origin. With
     gymnasium's default camera the walkers leave the frame (checked for Hopper)."""
     renderer = SegmentRenderer(env_id, size=96)
@@ -306,7 +306,11 @@ def test_clips_follow_the_agent_far_from_the_origin(env_id):
         untracked.sim = untracked.env.unwrapped
         assert agent_share_of_frame(untracked, states[10.0]) < 0.001
         untracked.close()
-    assert track_agent  # --capture-video's env goes through the same function
+    monkeypatch.chdir(tmp_path)  # RecordVideo writes videos/<run_name> here
+    recorded = make_env(env_id, 0, True, "tracking", False)()  # --capture-video's env: the same tracking camera
+    camera = recorded.unwrapped.mujoco_renderer
+    assert camera.default_cam_config["trackbodyid"] == 1 and camera.camera_id is None
+    recorded.close()
 
 
 def test_the_page_guide_is_the_tasks_or_the_flags_or_says_there_is_none():

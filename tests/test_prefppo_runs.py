@@ -152,8 +152,7 @@ def test_random_phase_only_diagnostic_is_ppo_on_the_env_reward_after_the_random_
     assert logged["charts/training_return"] == pytest.approx(logged["charts/episodic_return"])
 
 
-PAPER_TASKS = ["Hopper-v5", "Walker2d-v5", "HalfCheetah-v5", "Swimmer-v5", "Ant-v5", "Reacher-v5",
-               "InvertedPendulum-v5", "InvertedDoublePendulum-v5"]  # fmt: skip
+PAPER_TASKS = [f"{name}-v5" for name in SEGMENT_LENGTH]  # rl-teacher's table: the eight tasks of the paper's Fig. 1
 
 
 def reward_model_accuracy(
