@@ -354,18 +354,12 @@ class Preferences:
 
 def preference_store(path: str, segment_length: int, game: str, copy_from=None) -> PreferenceDB:
     """The database of D's rows on disk: both segments' uint8 frames, zlib-compressed (395 KB -> 4-21 KB a label by
-    game, measured on random play), and actions, their true returns; with `copy_from`, it starts with another run's
-    labels."""
+    game, measured on random play), and actions, their true returns."""
     frames = (2, segment_length + FRAME_STACK - 1, FRAME_SIZE, FRAME_SIZE)
     blobs = dict(true_returns=(2,), obs=frames, actions=(2, segment_length))
     shape = dict(game=game, segment_length=segment_length, frame_size=FRAME_SIZE, frame_stack=FRAME_STACK)
-    try:
-        store = PreferenceDB(path, shape, blobs, dict(obs=np.uint8, actions=np.uint8), compressed=["obs"])
-        if copy_from:
-            store.copy_from(copy_from)
-    except ValueError as e:
-        fail(str(e))
-    return store
+    uint8 = dict(obs=np.uint8, actions=np.uint8)
+    return PreferenceDB.open(path, shape, blobs, copy_from, dtypes=uint8, compressed=["obs"])
 
 
 # Pairs of D scored again without dropout after each epoch, for the losses that steer L2 and the held-out accuracy
@@ -691,34 +685,10 @@ def oracle_label(true_returns):
     return (torch.sign(true_returns[:, 0] - true_returns[:, 1]) + 1) / 2
 
 
-def ask_teacher(args, pool, num_queries, end_penalty, human=None):
-    """One round of queries: candidates cut from the pool, the picker's choice, and the teacher's labels as `D.add`'s
-    arguments; None if none was answered ("can't tell" is dropped, Sec. 2.2.1) or a human answers on the page while
-    RL goes on (Sec. 2.1). The true returns are the oracle's, game ends penalised."""
-    candidates = pool.sample_pairs(num_queries * args.candidate_multiplier)
-    picked = pick_queries(
-        pool, candidates, num_queries, args.query_selection, args.reward_batch_size, args.diverse_multiplier
-    )
-    queries = pool.segments(candidates[picked])
-    seg_rewards = oracle_rewards(queries.rewards, queries.episode_ends, end_penalty)
-    true_returns = seg_rewards.sum(-1)
-    if human is not None:
-        from prefrl_utils.human_teacher import ask  # what the page stores with an answer, what it draws the clips from
-
-        payload = dict(obs=queries.frames.numpy(), actions=queries.actions.numpy(), true_returns=true_returns.numpy())
-        return ask(human, queries.frames.numpy(), **payload)
-    if uses_bpref(args):
-        from prefrl_utils.teachers import bpref_label, teacher_params, typical_return
-
-        pool_rewards = oracle_rewards(pool.true_rewards[: pool.steps], pool.episode_ends[: pool.steps], end_penalty)
-        typical = typical_return(pool_rewards, pool.segment_length)
-        mu, answered = bpref_label(seg_rewards, typical, **teacher_params(args))
-    else:
-        mu, answered = oracle_label(true_returns), torch.ones(num_queries, dtype=torch.bool)
-    if not answered.any():
-        return None
-    labels = dict(obs=queries.frames[answered], actions=queries.actions[answered], mu=mu, teacher=args.teacher)
-    return labels | dict(true_returns=true_returns[answered])
+def oracle_teacher(seg_rewards, pool: SegmentPool):
+    """The oracle's labels of the picked pairs, from their oracle rewards per step (n, 2, L), as `D.add`'s mu; and
+    which pairs were answered (all). A B-Pref teacher (prefrl_utils.teachers) is called the same way."""
+    return oracle_label(seg_rewards.sum(-1)), torch.ones(len(seg_rewards), dtype=torch.bool)
 
 
 # A2C (CleanRL's ppo_atari.py Agent, OpenAI baselines' A2C update)
@@ -798,7 +768,7 @@ if __name__ == "__main__":
     # the preference database and the labeling page first: a bad --preferences or --label-port fails before ALE starts
     preferences = args.reward_source == "pref"
     num_asked = 0  # queries put to the teacher: the budget counts skipped ones too (B-Pref)
-    teacher, trainer = None, None  # a human's labeling page; with --async-reward, the reward trainer's process
+    human, trainer = None, None  # a human's labeling page; with --async-reward, the reward trainer's process
     if preferences:
         L, db_path = args.segment_length, f"{run_dir}/preferences.sqlite"
         # every label on disk before it counts: a killed run keeps them all; a resumed run has --preferences' already
@@ -815,7 +785,7 @@ if __name__ == "__main__":
             from prefrl_utils.render import frames_clip
 
             clip = partial(frames_clip, frame_stack=FRAME_STACK, frame_skip=FRAME_SKIP)
-            teacher = human_teacher.start(args, store, lambda: clip)
+            human = human_teacher.start(args, store, lambda: clip)
 
     # env setup: one endless episode per env for preference learning (App. A), the standard env for the baseline.
     # SAME_STEP autoreset keeps every stored step a real transition (gymnasium 1.x defaults to NEXT_STEP).
@@ -835,6 +805,14 @@ if __name__ == "__main__":
         in_use = dict(version=0, trainer_pairs_per_second=math.nan, val_accuracy=math.nan)  # that version's statistics
         pool = SegmentPool(args.pool_size, args.num_envs, L, args.ensemble_size)
         end_penalty = oracle_end_penalty(args.env_id, args.episode_end_penalty)
+        label_queries = oracle_teacher
+        if uses_bpref(args):
+            from prefrl_utils.teachers import bpref_teacher
+
+            def pool_rewards(pool):  # what B-Pref's thresholds scale with: the oracle's rewards in the pool
+                return oracle_rewards(pool.true_rewards[: pool.steps], pool.episode_ends[: pool.steps], end_penalty)
+
+            label_queries = bpref_teacher(args, pool_rewards)
         reward_credit = 0.0  # without --async-reward: pairs the reward model may train on, at reward_pairs_per_step
         logged_rewards = []  # learned and true rewards since the last correlation logged
 
@@ -920,15 +898,27 @@ if __name__ == "__main__":
                 writer.add_scalar("charts/episodic_length", final_info["episode"]["l"][i], global_step)  # frames
 
     def ask_labels(wanted: int) -> int:
-        """Asks the teacher for the labels the schedule wants by now and adds the answers to D; returns how many were
-        asked. A human gets a few at a time, and answers while RL goes on (Sec. 2.1)."""
+        """Asks the teacher the queries the schedule wants by now and adds the answers to D ("can't tell" is dropped,
+        Sec. 2.2.1); returns how many were asked. A human gets a few at a time, and answers while RL goes on (Sec.
+        2.1). The true returns are the oracle's, game ends penalised."""
         D.sync()  # the human's answers, which the page's thread committed since
-        num_new = wanted - num_asked if teacher is None else human_teacher.num_new(teacher, wanted, D.num_added)
+        num_new = wanted - num_asked if human is None else human_teacher.num_new(human, wanted, D.num_added)
         if num_new <= 0:
             return 0
-        labels = ask_teacher(args, pool, num_new, end_penalty, teacher)
-        if labels is not None:
-            D.add(**labels)
+        candidates = pool.sample_pairs(num_new * args.candidate_multiplier)
+        picker = dict(query_selection=args.query_selection, diverse_multiplier=args.diverse_multiplier)
+        picked = pick_queries(pool, candidates, num_new, batch_size=args.reward_batch_size, **picker)
+        queries = pool.segments(candidates[picked])
+        seg_rewards = oracle_rewards(queries.rewards, queries.episode_ends, end_penalty)
+        true_returns = seg_rewards.sum(-1)
+        if human is not None:  # the answers come with a later D.sync
+            labels = dict(obs=queries.frames.numpy(), actions=queries.actions.numpy())
+            human_teacher.ask(human, queries.frames.numpy(), **labels, true_returns=true_returns.numpy())
+            return num_new
+        mu, answered = label_queries(seg_rewards, pool)
+        if answered.any():
+            labels = dict(obs=queries.frames[answered], actions=queries.actions[answered], mu=mu)
+            D.add(**labels, true_returns=true_returns[answered], teacher=args.teacher)
         return num_new
 
     def fit_reward(pretraining: bool):
@@ -987,8 +977,8 @@ if __name__ == "__main__":
     if preferences and start_iteration < args.num_random_iterations:
         wanted = schedule(0)
         num_asked += ask_labels(wanted)
-        if teacher is not None:
-            num_asked += human_teacher.wait_for_labels(teacher, store, wanted, lambda: ask_labels(wanted))
+        if human is not None:
+            num_asked += human_teacher.wait_for_labels(human, store, wanted, lambda: ask_labels(wanted))
             D.sync()
         log_labels()
         take_up(fit_reward(pretraining=True))
@@ -998,8 +988,8 @@ if __name__ == "__main__":
             f"{args.num_labels - D.num_added} more labels asked over them",
             flush=True,
         )
-        if teacher is not None:
-            human_teacher.update_status(teacher, D.num_added, wanted, in_use["val_accuracy"])
+        if human is not None:
+            human_teacher.update_status(human, D.num_added, wanted, in_use["val_accuracy"])
 
     # RL: A2C on r̂, while the teacher is asked and r̂ refitted (three asynchronous processes in the paper, Sec. 2.1)
     for iteration in range(max(start_iteration, args.num_random_iterations) + 1, args.num_iterations + 1):
@@ -1030,8 +1020,8 @@ if __name__ == "__main__":
                 update = fit_reward(pretraining=False)
                 if update is not None:
                     take_up(update)
-                if teacher is not None:
-                    human_teacher.update_status(teacher, D.num_added, wanted, in_use["val_accuracy"])
+                if human is not None:
+                    human_teacher.update_status(human, D.num_added, wanted, in_use["val_accuracy"])
             logged_rewards.append(torch.stack([rewards.flatten(), true_rewards.flatten()]))  # learned, true
             if log_now:
                 learned_and_true = torch.cat(logged_rewards, 1)
@@ -1116,10 +1106,8 @@ if __name__ == "__main__":
             reward_model["bootstrap_counts"] = fitter_state["bootstrap_counts"]
         summary += f"; model in {save_model(run_dir, args, agent, **reward_model)}"
     print(summary)
-    if teacher is not None:
-        teacher.close(
-            f"The run has ended at step {global_step}, {D.num_added} labels of the budget's {args.num_labels}"
-        )
+    if human is not None:
+        human.close(f"The run has ended at step {global_step}, {D.num_added} labels of the budget's {args.num_labels}")
     if trainer is not None:
         trainer.process.terminate()
     envs.close()

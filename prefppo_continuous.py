@@ -19,7 +19,6 @@ from torch import nn, optim
 from torch.distributions.normal import Normal
 from torch.utils.tensorboard import SummaryWriter
 
-from prefrl_utils import fail
 from prefrl_utils.checkpoint import run_folder, save_checkpoint
 from prefrl_utils.checks import FLAG_RANGES, check_args, check_env, check_ranges
 from prefrl_utils.options import OptionalArgs, uses_bpref
@@ -86,8 +85,6 @@ class Args(OptionalArgs):  # the optional features' flags (--resume, --teacher-b
     # Preference learning arguments (Sec. 2.2 and App. A.1 of the paper)
     reward_source: Literal["pref", "env"] = "pref"
     """`pref`: PPO on the reward learned from preferences; `env`: plain PPO on the env's true reward (the baseline)"""
-    fixed_horizon: bool = False
-    """the paper's fixed-horizon episodes (App. A); off: episodes end as in the standard env, in an absorbing state"""
     num_labels: int = 1400
     """the label budget: preference queries answered over the whole run"""
     segment_length: int | None = None
@@ -162,61 +159,50 @@ TEACHER_REWARD = {
 
 
 class OracleReward(gym.Wrapper):
-    """With `oracle_reward`, pays the reward the oracle judges by; with `fixed_horizon`, also hides termination (App.
-    A: a done signal leaks reward information) and penalises the state where the standard env would have ended.
-    Always reports the *standard* env's return, for evaluation against published PPO numbers."""
+    """With `oracle_reward`, pays the reward the oracle judges by: the env's, less an unhealthy state's healthy bonus
+    (falling is worse than the absorbing state's 0), plus what a rater sees of a pendulum. Each episode reports the
+    standard env's return, for comparison with published PPO numbers, and the return the learner was paid."""
 
-    def __init__(self, env: gym.Env, fixed_horizon: bool, oracle_reward: bool = False):
+    def __init__(self, env: gym.Env, oracle_reward: bool):
         super().__init__(env)
-        self.fixed_horizon = fixed_horizon
-        self.oracle_reward = fixed_horizon or oracle_reward
+        self.oracle_reward = oracle_reward
         self.visible_terms = TEACHER_REWARD.get(env.spec.name, lambda sim: 0.0)
         # the bonus of the envs that end when unhealthy (Hopper, Walker2d, Ant); the pendulums' reward includes theirs
         self.healthy_reward = env.unwrapped._healthy_reward if hasattr(env.unwrapped, "is_healthy") else 0.0
 
     def reset(self, **kwargs):
-        self.standard_return, self.standard_length, self.standard_done = 0.0, 0, False
-        self.training_return = 0.0
+        self.standard_return, self.standard_length, self.training_return = 0.0, 0, 0.0
         return self.env.reset(**kwargs)
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        healthy = getattr(self.env.unwrapped, "is_healthy", True)  # known with terminate_when_unhealthy=False too
-        if not self.standard_done:
-            self.standard_return += float(reward)
-            self.standard_length += 1
-            self.standard_done = terminated or not healthy
-        if self.oracle_reward:  # an unhealthy state costs its healthy bonus: falling is worse than the absorbing 0
+        self.standard_return += float(reward)
+        self.standard_length += 1
+        if self.oracle_reward:
+            healthy = getattr(self.env.unwrapped, "is_healthy", True)  # known with terminate_when_unhealthy=False too
             reward = float(reward) + self.visible_terms(self.env.unwrapped) - (0.0 if healthy else self.healthy_reward)
         self.training_return += float(reward)
-        if self.fixed_horizon:
-            terminated = False
-        if terminated or truncated:
-            info["standard_return"], info["standard_length"] = self.standard_return, self.standard_length
-            info["training_return"] = self.training_return  # the true return of the episode the learner saw
+        if terminated or truncated:  # --fixed-horizon's FixedHorizon, inside, reports the standard return itself
+            info.setdefault("standard_return", self.standard_return)
+            info.setdefault("standard_length", self.standard_length)
+            info["training_return"] = self.training_return
         return obs, reward, terminated, truncated, info
-
-
-def make_mujoco(env_id: str, fixed_horizon: bool, **kwargs) -> gym.Env:
-    """The standard env, or one that keeps running when unhealthy."""
-    if fixed_horizon:
-        try:
-            return gym.make(env_id, terminate_when_unhealthy=False, **kwargs)
-        except TypeError:  # HalfCheetah, Swimmer, ...: nothing to switch off, OracleReward hides the rest
-            pass
-    return gym.make(env_id, **kwargs)
 
 
 def make_env(env_id, idx, capture_video, run_name, fixed_horizon, oracle_reward=False):
     def thunk():
-        if capture_video and idx == 0:
+        render = dict(render_mode="rgb_array") if capture_video and idx == 0 else {}
+        if fixed_horizon:
+            from prefrl_utils.fixed_horizon import FixedHorizon, make_unending
+
+            env = FixedHorizon(make_unending(env_id, **render))
+        else:
+            env = gym.make(env_id, **render)
+        if render:
             from prefrl_utils.render import track_agent  # a camera that follows the agent
 
-            env = track_agent(make_mujoco(env_id, fixed_horizon, render_mode="rgb_array"))
-            env = gym.wrappers.RecordVideo(env, f"videos/{run_name}")
-        else:
-            env = make_mujoco(env_id, fixed_horizon)
-        env = OracleReward(env, fixed_horizon, oracle_reward)
+            env = gym.wrappers.RecordVideo(track_agent(env), f"videos/{run_name}")
+        env = OracleReward(env, oracle_reward or fixed_horizon)  # the fixed horizon pays the oracle's reward
         return gym.wrappers.ClipAction(env)
 
     return thunk
@@ -381,17 +367,10 @@ class Preferences:
 
 
 def preference_store(path: str, segment_length: int, obs_dim: int, act_dim: int, copy_from=None) -> PreferenceDB:
-    """The database of D's rows on disk: both segments' raw obs and actions, their true and anchors' returns; with
-    `copy_from`, it starts with another run's labels."""
+    """The database of D's rows on disk: both segments' raw obs and actions, their true and anchors' returns."""
     blobs = dict(true_returns=(2,), obs=(2, segment_length, obs_dim), actions=(2, segment_length, act_dim))
     shape = dict(segment_length=segment_length, obs_dim=obs_dim, act_dim=act_dim)
-    try:
-        store = PreferenceDB(path, shape, blobs | dict(anchor_returns=(2,)))
-        if copy_from:
-            store.copy_from(copy_from)
-    except ValueError as e:
-        fail(str(e))
-    return store
+    return PreferenceDB.open(path, shape, blobs | dict(anchor_returns=(2,)), copy_from)
 
 
 def train_reward_ensemble(
@@ -513,10 +492,6 @@ class SegmentPool:
             states=steps("states"),
         )
 
-    def sample_segments(self, num: int) -> Segments:
-        """Uniform over the pool's valid segments."""
-        return self.cut(torch.randint(self.num_segments(), (num,)))
-
     def sample_pairs(self, num_pairs: int) -> Segments:
         """Pairs of two different segments (one twice would be a query that says nothing): obs (n, 2, L, D), actions
         (n, 2, L, A), true rewards (n, 2, L), states (n, 2, L, S)."""
@@ -558,42 +533,10 @@ def oracle_label(true_returns):
     return (torch.sign(true_returns[:, 0] - true_returns[:, 1]) + 1) / 2
 
 
-def ask_teacher(args, ensemble, D, pool, num_queries, device, anchor_pool=None, human=None):
-    """One round of queries: candidates cut from the pool, the picker's choice, and the teacher's labels as `D.add`'s
-    arguments; None if none was answered ("can't tell" is dropped, Sec. 2.2.1) or a human answers on the page while
-    RL goes on (Sec. 2.1). With an anchor pool, each pair's second segment is an anchor, of known return."""
-    num_candidates = num_queries * args.candidate_multiplier
-    if anchor_pool is None:
-        candidates = pool.sample_pairs(num_candidates)
-    else:
-        from prefrl_utils.offline import anchored_pairs
-
-        candidates = Segments(*anchored_pairs(pool, anchor_pool, num_candidates))
-    seg_obs, seg_actions = candidates.obs.to(device), candidates.actions.to(device)
-    picked = pick_queries(
-        ensemble, seg_obs, seg_actions, num_queries, args.query_selection, args.diverse_multiplier, D.obs
-    )
-    queries = Segments(*(column[picked] for column in candidates))
-    true_returns = queries.rewards.sum(-1)
-    if human is not None:
-        from prefrl_utils.human_teacher import ask  # what the page stores with an answer, what it draws the clips from
-
-        payload = dict(obs=queries.obs.numpy(), actions=queries.actions.numpy(), true_returns=true_returns.numpy())
-        return ask(human, queries.states.numpy(), **payload)
-    if uses_bpref(args):
-        from prefrl_utils.teachers import bpref_label, teacher_params, typical_segment_return
-
-        mu, answered = bpref_label(queries.rewards, typical_segment_return(pool), **teacher_params(args))
-    else:
-        mu, answered = oracle_label(true_returns), torch.ones(num_queries, dtype=torch.bool)
-    if not answered.any():
-        return None
-    anchor_returns = torch.full_like(true_returns, math.nan)
-    if anchor_pool is not None:
-        anchor_returns[:, 1] = true_returns[:, 1]
-    labelled = Segments(*(column[answered] for column in queries))
-    labels = dict(obs=labelled.obs, actions=labelled.actions, mu=mu, teacher=args.teacher)
-    return labels | dict(true_returns=true_returns[answered], anchor_returns=anchor_returns[answered])
+def oracle_teacher(seg_rewards, pool: SegmentPool):
+    """The oracle's labels of the picked pairs, from their true per-step rewards (n, 2, L), as `D.add`'s mu; and which
+    pairs were answered (all). A B-Pref teacher (prefrl_utils.teachers) is called the same way."""
+    return oracle_label(seg_rewards.sum(-1)), torch.ones(len(seg_rewards), dtype=torch.bool)
 
 
 # PPO (CleanRL's ppo_continuous_action.py)
@@ -697,7 +640,7 @@ if __name__ == "__main__":
 
     agent = Agent(envs).to(device)
     optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
-    num_asked, teacher = 0, None  # queries put to the teacher (skipped ones count, as in B-Pref); a human's page
+    num_asked, human = 0, None  # queries put to the teacher (skipped ones count, as in B-Pref); a human's page
     if preferences:
         reward_ensemble = RewardEnsemble(obs_dim, act_dim, args.ensemble_size, args.reward_dropout).to(device)
         reward_optimizer = optim.Adam(reward_ensemble.parameters(), lr=args.reward_learning_rate)
@@ -715,10 +658,15 @@ if __name__ == "__main__":
         pool = SegmentPool(args.pool_rollouts, L)
         if dataset is not None:
             offline_pool, anchor_pool = offline.offline_pools(dataset, L, args.anchor_fraction, SegmentPool)
+        label_queries = oracle_teacher
+        if uses_bpref(args):
+            from prefrl_utils.teachers import bpref_teacher
+
+            label_queries = bpref_teacher(args, lambda pool: torch.cat([r.rewards.flatten() for r in pool.rollouts]))
         if args.teacher == "human":
             from prefrl_utils import human_teacher
 
-            teacher = human_teacher.start(args, store)
+            human = human_teacher.start(args, store)
 
     # ALGO Logic: Storage setup
     obs = torch.zeros((args.num_steps, args.num_envs, obs_dim)).to(device)
@@ -730,7 +678,7 @@ if __name__ == "__main__":
     values = torch.zeros((args.num_steps, args.num_envs)).to(device)
     terminations = torch.zeros((args.num_steps, args.num_envs)).to(device)
     episode_ends = torch.zeros((args.num_steps, args.num_envs)).to(device)
-    state_dim = envs.call("state_vector")[0].shape[0] if teacher is not None else 0
+    state_dim = envs.call("state_vector")[0].shape[0] if human is not None else 0
     sim_states = torch.zeros((args.num_steps, args.num_envs, state_dim))  # what a human's clips are drawn from
     discounted_return, learned_return = np.zeros(args.num_envs), np.zeros(args.num_envs)
     recorder = offline.Recorder(args.save_dataset) if args.save_dataset else None
@@ -811,15 +759,32 @@ if __name__ == "__main__":
         return executed_actions
 
     def ask_labels(wanted: int, from_pool: SegmentPool, anchors=None) -> int:
-        """Asks the teacher for the labels the schedule wants by now and adds the answers to D; returns how many were
-        asked. A human gets a few at a time, and answers while RL goes on (Sec. 2.1)."""
+        """Asks the teacher the queries the schedule wants by now and adds the answers to D ("can't tell" is dropped,
+        Sec. 2.2.1); returns how many were asked. A human gets a few at a time, and answers while RL goes on (Sec.
+        2.1). With an anchor pool, each pair's second segment is an anchor, of known return."""
         D.sync()  # the human's answers, which the page's thread committed since
-        num_new = wanted - num_asked if teacher is None else human_teacher.num_new(teacher, wanted, len(D))
+        num_new = wanted - num_asked if human is None else human_teacher.num_new(human, wanted, len(D))
         if num_new <= 0:
             return 0
-        labels = ask_teacher(args, reward_ensemble, D, from_pool, num_new, device, anchors, teacher)
-        if labels is not None:
-            D.add(**labels)
+        num_candidates = num_new * args.candidate_multiplier
+        if anchors is None:
+            candidates = from_pool.sample_pairs(num_candidates)
+        else:
+            candidates = offline.anchored_pairs(from_pool, anchors, num_candidates)
+        seg_obs, seg_actions = candidates.obs.to(device), candidates.actions.to(device)
+        picker = dict(query_selection=args.query_selection, diverse_multiplier=args.diverse_multiplier, asked_obs=D.obs)
+        picked = pick_queries(reward_ensemble, seg_obs, seg_actions, num_new, **picker)
+        queries = Segments(*(column[picked] for column in candidates))
+        true_returns = queries.rewards.sum(-1)
+        if human is not None:  # the answers come with a later D.sync
+            labels = dict(obs=queries.obs.numpy(), actions=queries.actions.numpy())
+            human_teacher.ask(human, queries.states.numpy(), **labels, true_returns=true_returns.numpy())
+            return num_new
+        mu, answered = label_queries(queries.rewards, from_pool)
+        if answered.any():
+            told = None if anchors is None else offline.anchor_returns(true_returns)[answered]
+            labels = dict(obs=queries.obs[answered], actions=queries.actions[answered], mu=mu, anchor_returns=told)
+            D.add(**labels, true_returns=true_returns[answered], teacher=args.teacher)
         return num_new
 
     def log_reward_model():
@@ -828,8 +793,8 @@ if __name__ == "__main__":
         losses = dict(train_loss=train_loss, val_loss=val_loss, val_accuracy=val_accuracy, l2_coef=l2_coef)
         for name, value in losses.items():
             writer.add_scalar(f"reward/{name}", value.mean().item(), global_step)
-        if teacher is not None:
-            human_teacher.update_status(teacher, len(D), wanted, val_accuracy.mean().item())
+        if human is not None:
+            human_teacher.update_status(human, len(D), wanted, val_accuracy.mean().item())
 
     # Random-policy phase (App. A.1): rollouts of the initial policy fill the pool the first labels are cut from
     for iteration in range(start_iteration + 1, args.num_random_iterations + 1):
@@ -848,8 +813,8 @@ if __name__ == "__main__":
         initial_pool, anchors = (pool, None) if dataset is None else (offline_pool, anchor_pool)
         reward_ensemble.fit_input_scale(*initial_pool.steps())
         num_asked += ask_labels(initial, initial_pool, anchors)
-        if teacher is not None:
-            num_asked += human_teacher.wait_for_labels(teacher, D, initial, lambda: ask_labels(initial, pool))
+        if human is not None:
+            num_asked += human_teacher.wait_for_labels(human, D, initial, lambda: ask_labels(initial, pool))
         epoch = math.ceil(len(D) / args.reward_batch_size)  # minibatches
         for _ in range(args.pretrain_epochs if len(D) else 0):  # a skipping teacher may have left D empty
             l2_coef, train_loss, val_loss, val_accuracy = fit_reward(D, l2_coef, epoch)
@@ -1014,7 +979,7 @@ if __name__ == "__main__":
         reward_model = dict(reward_ensemble=reward_ensemble, bootstrap_counts=D.counts) if preferences else {}
         summary += f"; model in {save_model(run_dir, args, agent, obs_rms, **reward_model)}"
     print(summary)
-    if teacher is not None:
-        teacher.close(f"The run has ended: {global_step} steps, {len(D)} labels of the budget's {args.num_labels}")
+    if human is not None:
+        human.close(f"The run has ended: {global_step} steps, {len(D)} labels of the budget's {args.num_labels}")
     envs.close()
     writer.close()

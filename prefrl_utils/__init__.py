@@ -12,6 +12,7 @@ algorithm. Each module is imported by the script only where its feature is used,
 - offline: datasets of recorded steps and anchors (`--offline-dataset`, `--anchor-fraction`, `--save-dataset`)
 - targets: the regression target of Sec. 3.3 (`--reward-loss regression`)
 - evals: the final policy's evaluation on the standard env (`--eval-episodes`)
+- fixed_horizon: the paper's fixed-horizon episodes, which hide termination (`--fixed-horizon`, MuJoCo)
 """
 
 

@@ -3,6 +3,8 @@ dataset's segments instead of on random-policy rollouts; `--anchor-fraction` tel
 of some of its episodes (anchor segments). The file: an .npz archive, one row per step, episodes one after another
 (prefrl_utils/README.md)."""
 
+import math
+
 import gymnasium as gym
 import numpy as np
 import torch
@@ -100,7 +102,19 @@ def offline_pools(dataset, segment_length: int, anchor_fraction: float, make_poo
     return pools
 
 
+def sample_segments(pool, num: int):
+    """Uniform over the pool's valid segments."""
+    return pool.cut(torch.randint(pool.num_segments(), (num,)))
+
+
 def anchored_pairs(pool, anchor_pool, num_pairs: int):
     """Candidate pairs whose second segment is an anchor: a segment of the pool against one of known return."""
-    pairs = zip(pool.sample_segments(num_pairs), anchor_pool.sample_segments(num_pairs), strict=True)
-    return tuple(torch.stack(pair, 1) for pair in pairs)
+    segments, anchors = sample_segments(pool, num_pairs), sample_segments(anchor_pool, num_pairs)
+    return type(segments)(*(torch.stack(pair, 1) for pair in zip(segments, anchors, strict=True)))
+
+
+def anchor_returns(true_returns):
+    """The returns the reward model is told, (n, 2): the second segment's of each anchored pair, NaN the first's."""
+    known = torch.full_like(true_returns, math.nan)
+    known[:, 1] = true_returns[:, 1]
+    return known

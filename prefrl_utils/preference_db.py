@@ -12,6 +12,8 @@ import zlib
 import numpy as np
 import torch
 
+from prefrl_utils import fail
+
 
 class PreferenceDB:
     """Labels on disk: per row the time, the teacher, mu = P(first segment preferred), and blobs of the given per-row
@@ -30,6 +32,18 @@ class PreferenceDB:
             con.execute(f"CREATE TABLE IF NOT EXISTS labels ({columns})")
             con.executemany("INSERT OR IGNORE INTO meta VALUES (?, ?)", shape.items())
         self.check(path)
+
+    @classmethod
+    def open(cls, path: str, shape: dict, blobs: dict, copy_from=None, **kwargs):
+        """The database at `path`, made if new; with `copy_from`, it starts with another run's labels. A file of
+        another shape is a one-line error."""
+        try:
+            store = cls(path, shape, blobs, **kwargs)
+            if copy_from:
+                store.copy_from(copy_from)
+        except ValueError as e:
+            fail(str(e))
+        return store
 
     def __len__(self):
         """The labels on disk: every one given, by any writer."""

@@ -33,9 +33,15 @@ def typical_return(step_rewards, segment_length: int) -> float:
     return step_rewards.mean().item() * segment_length
 
 
-def typical_segment_return(pool) -> float:
-    """`typical_return` of prefppo_continuous.py's pool."""
-    return typical_return(torch.cat([r.rewards.flatten() for r in pool.rollouts]), pool.segment_length)
+def bpref_teacher(args, pool_rewards):
+    """The teacher of `--teacher` and the `--teacher-*` flags, called as the scripts' `oracle_teacher` is: on the
+    picked pairs' true per-step rewards and the pool, whose true rewards (`pool_rewards(pool)`) scale its thresholds."""
+
+    def label(seg_rewards, pool):
+        typical = typical_return(pool_rewards(pool), pool.segment_length)
+        return bpref_label(seg_rewards, typical, **teacher_params(args))
+
+    return label
 
 
 def is_oracle(args) -> bool:

@@ -21,13 +21,14 @@ from prefppo_continuous import (
     fill_in_runtime_args,
     labels_wanted,
     learned_rewards,
-    make_mujoco,
     oracle_label,
     pick_queries,
     preference_loss,
     train_reward_ensemble,
 )
 from prefrl_utils.checks import FLAG_RANGES, check_ranges
+from prefrl_utils.fixed_horizon import FixedHorizon, make_unending
+from prefrl_utils.offline import sample_segments
 
 
 def test_bradley_terry_loss_matches_hand_computation():
@@ -196,7 +197,7 @@ def test_pool_keeps_each_rollout_after_its_buffers_are_overwritten():
     for rollout in range(3):
         obs[:], rewards[:], states[:] = rollout, rollout, rollout
         pool.add(obs, torch.full((20, 1, 1), float(rollout)), rewards, states, torch.zeros(20, 1))
-    seg_obs, seg_actions, seg_rewards, seg_states = pool.sample_segments(300)
+    seg_obs, seg_actions, seg_rewards, seg_states = sample_segments(pool, 300)
     assert set(seg_actions.unique().tolist()) == {0.0, 1.0, 2.0}  # segments from all three rollouts
     assert torch.equal(seg_obs[..., :1], seg_actions)  # each step's observation with its own action
     assert torch.equal(seg_rewards, seg_actions[..., 0]) and torch.equal(seg_states, seg_obs)
@@ -211,7 +212,7 @@ def test_pool_segment_that_reaches_a_termination_goes_on_in_the_absorbing_state(
     obs = torch.stack([steps, torch.arange(num_envs).float().expand(num_steps, -1)], -1)  # (step, env)
     pool = SegmentPool(1, length)
     pool.add(obs, obs + 100, torch.ones(num_steps, num_envs), obs, ends, terminations)
-    seg_obs, seg_actions, seg_rewards, seg_states = pool.sample_segments(2000)
+    seg_obs, seg_actions, seg_rewards, seg_states = sample_segments(pool, 2000)
     ended = seg_obs.isnan().all(-1)
     assert torch.equal(ended, seg_actions.isnan().all(-1)) and not seg_obs[~ended].isnan().any()
     assert (seg_rewards == (~ended).float()).all()  # the absorbing state earns 0
@@ -284,7 +285,7 @@ def test_learned_rewards_centre_on_the_rollout_until_a_segment_ends_then_scale_o
 
 def test_training_env_never_terminates_and_reports_the_standard_return():
     actions = np.random.default_rng(0).uniform(-1, 1, (1000, 3))
-    env = OracleReward(make_mujoco("Hopper-v5", fixed_horizon=True), fixed_horizon=True)
+    env = OracleReward(FixedHorizon(make_unending("Hopper-v5")), oracle_reward=True)
     env.reset(seed=3)
     fixed_return = 0.0
     for t, action in enumerate(actions):
@@ -314,7 +315,7 @@ def test_training_env_never_terminates_and_reports_the_standard_return():
 
 
 def test_by_default_the_learner_sees_the_standard_termination_and_the_oracles_reward():
-    env = OracleReward(make_mujoco("Hopper-v5", fixed_horizon=False), fixed_horizon=False, oracle_reward=True)
+    env = OracleReward(gym.make("Hopper-v5"), oracle_reward=True)
     env.reset(seed=3)
     steps = 0
     for action in np.random.default_rng(0).uniform(-1, 1, (1000, 3)):
@@ -401,7 +402,7 @@ def test_reward_model_inputs_are_standardised_once_by_the_pool_ignoring_the_abso
 def test_pendulum_oracles_pay_what_a_rater_sees():
     """InvertedPendulum: the env's 1 a step less the pole's squared tilt; InvertedDoublePendulum: the env's reward and
     10 x the tip's height above 1 m (rl-teacher's rewards, TEACHER_REWARD)."""
-    env = OracleReward(make_mujoco("InvertedPendulum-v5", fixed_horizon=False), fixed_horizon=False, oracle_reward=True)
+    env = OracleReward(gym.make("InvertedPendulum-v5"), oracle_reward=True)
     rewards = {}
     for tilt in (0.0, 0.1):
         env.reset(seed=0)
@@ -411,7 +412,7 @@ def test_pendulum_oracles_pay_what_a_rater_sees():
         assert not terminated
         assert rewards[tilt] == pytest.approx(1.0 - sim.data.qpos[1] ** 2)
     assert rewards[0.1] < rewards[0.0] - 0.005  # the tilted pole is worse
-    env = OracleReward(make_mujoco("InvertedDoublePendulum-v5", False), fixed_horizon=False, oracle_reward=True)
+    env = OracleReward(gym.make("InvertedDoublePendulum-v5"), oracle_reward=True)
     env.reset(seed=0)
     _, reward, _, _, info = env.step(np.zeros(1))
     tip_height = env.unwrapped.data.site_xpos[0, 2]
@@ -424,7 +425,7 @@ def test_pendulum_oracles_pay_what_a_rater_sees():
 def test_the_oracle_pays_the_standard_reward_control_cost_included(env_id):
     """Stepped like the standard env with the same actions, the oracle pays what it pays, control cost included (a
     rater sees a limb thrash); on Reacher that cost is most of a random arm's reward."""
-    oracle = OracleReward(make_mujoco(env_id, fixed_horizon=False), fixed_horizon=False, oracle_reward=True)
+    oracle = OracleReward(gym.make(env_id), oracle_reward=True)
     standard = gym.make(env_id)
     oracle.reset(seed=0), standard.reset(seed=0)
     control_costs, oracle_rewards = [], []
