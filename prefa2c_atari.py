@@ -629,9 +629,13 @@ class SegmentPool:
         return starts
 
     def sample_pairs(self, num_pairs: int):
-        """Uniform over valid segment starts: (num_pairs, 2, 2) of (step, env)."""
+        """Pairs of two different valid segment starts (one twice would be a query that says nothing), the first
+        uniform, the second uniform over the others, as the MuJoCo script's pool draws them: (num_pairs, 2, 2) of
+        (step, env). A pool with a single segment gives it twice."""
         starts = self.valid_starts()
-        return starts[torch.randint(len(starts), (2 * num_pairs,))].view(num_pairs, 2, 2)
+        first = torch.randint(len(starts), (num_pairs,))
+        second = (first + torch.randint(1, max(2, len(starts)), (num_pairs,))) % len(starts)  # any of the others
+        return starts[torch.stack([first, second], 1)]
 
     def sample_steps(self, num_steps: int):
         """Observations of steps drawn uniformly from the pool, independently: uint8 (num_steps, 4, 84, 84)."""

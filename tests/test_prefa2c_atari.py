@@ -212,6 +212,43 @@ def test_pool_rebuilds_the_stacks_never_crosses_a_game_end_and_keeps_its_memory_
     assert round(db_bytes / 2**30, 1) == 1.1 and "1.1 GiB" in help_text
 
 
+def filled_pool(pool_size, num_envs, segment_length, num_steps):
+    """A pool given `num_steps` blank steps per env, no game ends: which starts are valid is up to the ring alone."""
+    pool = SegmentPool(pool_size, num_envs, segment_length, 1)
+    blank = torch.zeros(num_steps, num_envs)
+    pool.add(torch.zeros(num_steps, num_envs, 4, 84, 84, dtype=torch.uint8), blank.long(), blank, blank,
+             torch.zeros(1, num_steps, num_envs))  # fmt: skip
+    return pool
+
+
+def test_pairs_are_two_different_valid_segments_drawn_uniformly():
+    # Few valid starts, as in a small pool: 10 steps kept per env of the 14 played, segments of 6 steps, and a first
+    # stack reaching 3 steps back: steps 7 and 8 of each of the 3 envs. Drawn independently, 1 pair in 6 would be one
+    # segment twice, a query that says nothing.
+    pool = filled_pool(30, 3, 6, 14)
+    starts = pool.valid_starts()
+    assert sorted(map(tuple, starts.tolist())) == [(step, env) for step in (7, 8) for env in range(3)]
+    torch.manual_seed(0)
+    num_pairs = 3000
+    pairs = pool.sample_pairs(num_pairs)
+    assert pairs.shape == (num_pairs, 2, 2)
+    first, second = ([tuple(start) for start in pairs[:, i].tolist()] for i in range(2))
+    duplicates = sum(a == b for a, b in zip(first, second, strict=True))
+    assert duplicates == 0, f"{duplicates} of {num_pairs} pairs are one segment twice"
+    # each segment a valid start, the first uniform over them and the second uniform over the others: each of the 6
+    # starts first about 500 times, each of the 6 x 5 ordered pairs about 100 times (sd 10)
+    valid = set(map(tuple, starts.tolist()))
+    assert set(first) | set(second) <= valid
+    for drawn in (first, second):
+        assert all(abs(drawn.count(start) - num_pairs / 6) < 100 for start in valid), drawn
+    ordered = [(a, b) for a in valid for b in valid if a != b]
+    assert all(abs(sum(pair == p for pair in zip(first, second, strict=True)) - 100) < 50 for p in ordered)
+    # a pool with a single segment still gives pairs (of it twice) rather than failing
+    single = filled_pool(10, 1, 6, 6)
+    assert single.valid_starts().tolist() == [[0, 0]]
+    assert single.sample_pairs(4).tolist() == [[[0, 0], [0, 0]]] * 4
+
+
 def test_schedule_and_the_kept_labels(tmp_path):
     args = Args()
     assert (args.num_labels, args.initial_labels, args.label_buffer_size, args.label_schedule_horizon) == (
