@@ -28,6 +28,7 @@ from prefa2c_atari import (
     SegmentPool,
     fill_in_runtime_args,
     labels_wanted,
+    learned_rewards,
     make_env,
     oracle_end_penalty,
     oracle_label,
@@ -145,23 +146,48 @@ def test_network_shapes():
     assert action.shape == logprob.shape == entropy.shape == (2,) and value.shape == (2, 1)
 
 
-def test_reward_normalisation_sets_each_member_then_their_mean_to_mean_zero_std_one():
+def test_a2c_reward_is_one_affine_map_of_the_members_fitted_on_other_steps_with_the_reward_std():
+    """learned_rewards: each member standardised by its own mean and std, their mean standardised again, times
+    --reward-std (Sec. 2.2.3, App. A.2), all four statistics of the steps the version was normalised on. Checked on
+    fresh steps too: on the fitted steps alone, a reward standardised on whatever steps it is given looks the same."""
     torch.manual_seed(0)
     ensemble = RewardEnsemble(ensemble_size=3, dropout=0.5)
-    obs = torch.randint(0, 256, (100, 3, 4, 84, 84), dtype=torch.uint8)  # (steps, envs, ...), as a rollout
-    ensemble.fit_normalization(obs)
-    with torch.no_grad():
-        members = ensemble.member_rewards(obs).flatten(1)  # (3, 300), raw
-        reward = ensemble(obs)
-    assert reward.shape == (100, 3)
-    # each member on its own first (Sec. 2.2.3), on the fitted steps; raw, they are not
-    per_member = (members - ensemble.member_mean[:, None]) / ensemble.member_std[:, None]
-    assert per_member.mean(1).tolist() == pytest.approx([0.0] * 3, abs=1e-4)
-    assert per_member.std(1).tolist() == pytest.approx([1.0] * 3, abs=1e-4)
-    assert not members.std(1).tolist() == pytest.approx([1.0] * 3, abs=0.05)
-    # then their mean, normalised again: the reward A2C gets, by hand
-    mean = per_member.mean(0)
-    assert reward.flatten().tolist() == pytest.approx(((mean - mean.mean()) / mean.std()).tolist(), abs=1e-4)
+    with torch.no_grad():  # members of very different scales and offsets, so that the per-member step matters
+        for member, scale, offset in zip(ensemble.members, [1.0, 20.0, 0.2], [0.0, 5.0, -3.0], strict=True):
+            member[-1].weight.mul_(scale), member[-1].bias.add_(offset)
+    fitted = torch.randint(0, 256, (64, 2, 4, 84, 84), dtype=torch.uint8)  # (steps, envs, ...), as a rollout
+    fresh = torch.randint(128, 256, (32, 2, 4, 84, 84), dtype=torch.uint8)  # other, brighter steps
+    ensemble.fit_normalization(fitted)
+    reward_std = Args().reward_std
+    assert reward_std == 0.05  # App. A.2
+
+    def raw_members(obs):  # each member's reward without dropout, (3, steps, envs)
+        ensemble.eval()
+        with torch.no_grad():
+            return ensemble.member_rewards(obs)
+
+    # each member's statistics and those of their standardised mean, on the fitted steps, by hand
+    members = raw_members(fitted).flatten(1)  # (3, 128)
+    member_mean, member_std = members.mean(1, keepdim=True), members.std(1, keepdim=True)
+    assert not member_std.flatten().tolist() == pytest.approx([member_std[0].item()] * 3, rel=0.5)  # far apart
+    average = ((members - member_mean) / member_std).mean(0)
+    average_mean, average_std = average.mean(), average.std()
+
+    for obs in (fitted, fresh):
+        ensemble.train()  # as after a version is loaded: learned_rewards scores without dropout all the same
+        rewards, member_rewards = learned_rewards(ensemble, obs, reward_std)
+        members = raw_members(obs)
+        assert rewards.shape == obs.shape[:2] and torch.allclose(member_rewards, members, atol=1e-6)
+        with torch.no_grad():  # the ensemble's forward is the same map, unscaled
+            assert torch.allclose(reward_std * ensemble(obs), rewards, atol=1e-6)
+        members = members.flatten(1)
+        expected = reward_std * (((members - member_mean) / member_std).mean(0) - average_mean) / average_std
+        assert rewards.flatten().tolist() == pytest.approx(expected.tolist(), abs=1e-5)
+        if obs is fitted:  # A2C's reward has mean 0 and std --reward-std on the steps it was normalised on
+            assert rewards.mean().item() == pytest.approx(0.0, abs=1e-6)
+            assert rewards.std().item() == pytest.approx(reward_std, rel=1e-4)
+        else:  # and the same map elsewhere, where it need not have either (here -0.024)
+            assert abs(rewards.mean().item()) > reward_std / 10
 
 
 def test_pool_rebuilds_the_stacks_never_crosses_a_game_end_and_keeps_its_memory_bound():
