@@ -26,6 +26,7 @@ from prefa2c_atari import (
     RewardEnsemble,
     RewardFitter,
     SegmentPool,
+    adapt_l2,
     fill_in_runtime_args,
     labels_wanted,
     learned_rewards,
@@ -343,6 +344,55 @@ def test_reward_fitter_visits_each_label_once_an_epoch_and_steers_l2_by_the_held
         assert fitter.l2_coef == pytest.approx(expected, rel=1e-6), (ratio, l2, fitter.l2_coef)
         directions += direction.tolist()
     assert directions == [1.0] * 9 + [-1.0] * 9
+
+
+def test_adaptive_l2_steps_by_1_1_the_way_the_loss_ratio_says_within_l2_range():
+    """App. A: L2 up where the held-out loss is above 1.5x the training loss, down below 1.1x, else kept; by the
+    factor 1.1 (once an epoch, RewardFitter.end_epoch), within L2_RANGE times --reward-l2."""
+    bounds = tuple(f * Args().reward_l2 for f in L2_RANGE)
+    assert bounds == pytest.approx((1e-4, 1.0))
+    train = torch.tensor([0.2, 0.6, 0.6, 0.6, 0.6, 0.2])
+    val = torch.tensor([0.5, 0.906, 0.894, 0.666, 0.654, 0.1])  # ratios 2.5, 1.51, 1.49, 1.11, 1.09, 0.5
+    l2 = torch.full((6,), 1e-3)
+    assert adapt_l2(l2, train, val, bounds=bounds).tolist() == pytest.approx(
+        [1.1e-3, 1.1e-3, 1e-3, 1e-3, 1e-3 / 1.1, 1e-3 / 1.1], rel=1e-6)  # fmt: skip
+    # at the bounds: up from near the top stops at it, down from near the bottom too; each bound moves inwards
+    l2 = torch.tensor([0.95, 1.0, 1.05e-4, 1e-4, 1.0, 1e-4])
+    val = torch.tensor([0.5, 0.5, 0.1, 0.1, 0.1, 0.5])  # up, up, down, down, down, up
+    train = torch.full((6,), 0.2)
+    assert adapt_l2(l2, train, val, bounds=bounds).tolist() == pytest.approx(
+        [1.0, 1.0, 1e-4, 1e-4, 1 / 1.1, 1.1e-4], rel=1e-6)  # fmt: skip
+
+
+def test_an_epoch_whose_held_out_loss_is_far_above_the_training_loss_raises_l2(tmp_path):
+    """RewardFitter.end_epoch on three members that prefer every pair's bright first segment alike, no training:
+    member 0 trains on the pairs that say so and holds out those that say the opposite (held-out loss far above
+    its training loss: L2 up by 1.1), member 1 the other way round (down by 1.1), member 2 holds out nothing (kept)."""
+    torch.manual_seed(0)
+    db = Preferences(3000, 1, 3, preference_store(str(tmp_path / "preferences.sqlite"), 1, "pong"))
+    frames = torch.zeros(40, 2, 4, 84, 84, dtype=torch.uint8)
+    frames[:, 0, :, 20:40] = 200
+    db.add(frames, torch.zeros(40, 2, 1, dtype=torch.uint8), torch.ones(40), torch.zeros(40, 2))
+    fitter = RewardFitter(db, Args(), "cpu")
+    ensemble = fitter.reward_ensemble.eval()
+    with torch.no_grad():
+        for member in ensemble.members[1:]:  # the same preferences: the labels below are right or wrong for all
+            member.load_state_dict(ensemble.members[0].state_dict())
+        returns = ensemble.segment_returns(db.frames[:1])[0, 0]
+        for member in ensemble.members:  # confident: segment returns 10 apart, P[bright first] near 0 or 1
+            member[-1].weight.mul_(10 / (returns[0] - returns[1]).abs())
+        returns = ensemble.segment_returns(db.frames[:1])[0, 0]
+    assert (returns[0] - returns[1]).abs().item() == pytest.approx(10, rel=1e-3)
+    agreeing = float(returns[0] > returns[1])
+    db.mu[:30], db.mu[30:40] = agreeing, 1 - agreeing
+    db.counts[:40] = 1.0
+    db.counts[30:40, 0] = 0.0  # member 0 holds out the pairs that disagree with it
+    db.counts[:30, 1] = 0.0  # member 1 holds out the pairs that agree with it
+    assert fitter.l2_coef.tolist() == pytest.approx([Args().reward_l2] * 3)
+    fitter.end_epoch()
+    ratio = (fitter.stats["val_loss"] / fitter.stats["train_loss"]).tolist()
+    assert ratio[0] > 10 and ratio[1] < 0.1 and np.isnan(ratio[2]), ratio
+    assert fitter.l2_coef.tolist() == pytest.approx([1.1e-3, 1e-3 / 1.1, 1e-3], rel=1e-6)
 
 
 @pytest.mark.parametrize("game, penalised", [("Breakout", True), ("Pong", False)])
