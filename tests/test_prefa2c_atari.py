@@ -288,6 +288,16 @@ def test_schedule_and_the_kept_labels(tmp_path):
     assert all(a <= b for a, b in zip(wanted, wanted[1:], strict=False))
     # the rate follows 5e6 / (T + 5e6): by T = 5e6, ln 2 / ln 11 of the later labels are asked
     assert labels_wanted(5_000_000, total, 3300, 500, 5e6) == 500 + int(2800 * np.log(2) / np.log(11))
+    # in between, by hand: 500 + floor(2800 ln(1 + T / 5e6) / ln 11), e.g. T = 1M: 2800 x 0.18232 / 2.39790 = 212.90,
+    # 2.5M: x 0.40547 = 473.46, 12.5M: x 1.25276 = 1462.84, 25M: x 1.79176 = 2092.22; from the first rollout of RL
+    # (320 frames: 0.07) to the last before the end (49,999,680: 2799.99), then the whole budget and no more
+    for rl_frames, expected in [(320, 500), (1_000_000, 712), (2_500_000, 973), (12_500_000, 1962),
+                                (25_000_000, 2592), (49_999_680, 3299), (total, 3300), (60_000_000, 3300)]:  # fmt: skip
+        assert labels_wanted(rl_frames, total, 3300, 500, 5e6) == expected, rl_frames
+    # a shorter horizon spends more early: T = 5M of 50M with T0 = 5e5, 2800 ln 11 / ln 101 = 1454.81
+    assert labels_wanted(5_000_000, total, 3300, 500, 5e5) == 1954
+    # initial labels beyond the budget: the budget, all asked before RL
+    assert [labels_wanted(t, total, 300, 500, 5e6) for t in (0, 5_000_000, total)] == [300] * 3
 
     db = Preferences(3000, 1, 3, preference_store(str(tmp_path / "preferences.sqlite"), 1, "pong"))
     for first in range(0, 3300, 150):
