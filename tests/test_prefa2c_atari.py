@@ -26,8 +26,10 @@ from prefa2c_atari import (
     RewardEnsemble,
     RewardFitter,
     SegmentPool,
+    adapt_l2,
     fill_in_runtime_args,
     labels_wanted,
+    learned_rewards,
     make_env,
     oracle_end_penalty,
     oracle_label,
@@ -145,23 +147,48 @@ def test_network_shapes():
     assert action.shape == logprob.shape == entropy.shape == (2,) and value.shape == (2, 1)
 
 
-def test_reward_normalisation_sets_each_member_then_their_mean_to_mean_zero_std_one():
+def test_a2c_reward_is_one_affine_map_of_the_members_fitted_on_other_steps_with_the_reward_std():
+    """learned_rewards: each member standardised by its own mean and std, their mean standardised again, times
+    --reward-std (Sec. 2.2.3, App. A.2), all four statistics of the steps the version was normalised on. Checked on
+    fresh steps too: on the fitted steps alone, a reward standardised on whatever steps it is given looks the same."""
     torch.manual_seed(0)
     ensemble = RewardEnsemble(ensemble_size=3, dropout=0.5)
-    obs = torch.randint(0, 256, (100, 3, 4, 84, 84), dtype=torch.uint8)  # (steps, envs, ...), as a rollout
-    ensemble.fit_normalization(obs)
-    with torch.no_grad():
-        members = ensemble.member_rewards(obs).flatten(1)  # (3, 300), raw
-        reward = ensemble(obs)
-    assert reward.shape == (100, 3)
-    # each member on its own first (Sec. 2.2.3), on the fitted steps; raw, they are not
-    per_member = (members - ensemble.member_mean[:, None]) / ensemble.member_std[:, None]
-    assert per_member.mean(1).tolist() == pytest.approx([0.0] * 3, abs=1e-4)
-    assert per_member.std(1).tolist() == pytest.approx([1.0] * 3, abs=1e-4)
-    assert not members.std(1).tolist() == pytest.approx([1.0] * 3, abs=0.05)
-    # then their mean, normalised again: the reward A2C gets, by hand
-    mean = per_member.mean(0)
-    assert reward.flatten().tolist() == pytest.approx(((mean - mean.mean()) / mean.std()).tolist(), abs=1e-4)
+    with torch.no_grad():  # members of very different scales and offsets, so that the per-member step matters
+        for member, scale, offset in zip(ensemble.members, [1.0, 20.0, 0.2], [0.0, 5.0, -3.0], strict=True):
+            member[-1].weight.mul_(scale), member[-1].bias.add_(offset)
+    fitted = torch.randint(0, 256, (64, 2, 4, 84, 84), dtype=torch.uint8)  # (steps, envs, ...), as a rollout
+    fresh = torch.randint(128, 256, (32, 2, 4, 84, 84), dtype=torch.uint8)  # other, brighter steps
+    ensemble.fit_normalization(fitted)
+    reward_std = Args().reward_std
+    assert reward_std == 0.05  # App. A.2
+
+    def raw_members(obs):  # each member's reward without dropout, (3, steps, envs)
+        ensemble.eval()
+        with torch.no_grad():
+            return ensemble.member_rewards(obs)
+
+    # each member's statistics and those of their standardised mean, on the fitted steps, by hand
+    members = raw_members(fitted).flatten(1)  # (3, 128)
+    member_mean, member_std = members.mean(1, keepdim=True), members.std(1, keepdim=True)
+    assert not member_std.flatten().tolist() == pytest.approx([member_std[0].item()] * 3, rel=0.5)  # far apart
+    average = ((members - member_mean) / member_std).mean(0)
+    average_mean, average_std = average.mean(), average.std()
+
+    for obs in (fitted, fresh):
+        ensemble.train()  # as after a version is loaded: learned_rewards scores without dropout all the same
+        rewards, member_rewards = learned_rewards(ensemble, obs, reward_std)
+        members = raw_members(obs)
+        assert rewards.shape == obs.shape[:2] and torch.allclose(member_rewards, members, atol=1e-6)
+        with torch.no_grad():  # the ensemble's forward is the same map, unscaled
+            assert torch.allclose(reward_std * ensemble(obs), rewards, atol=1e-6)
+        members = members.flatten(1)
+        expected = reward_std * (((members - member_mean) / member_std).mean(0) - average_mean) / average_std
+        assert rewards.flatten().tolist() == pytest.approx(expected.tolist(), abs=1e-5)
+        if obs is fitted:  # A2C's reward has mean 0 and std --reward-std on the steps it was normalised on
+            assert rewards.mean().item() == pytest.approx(0.0, abs=1e-6)
+            assert rewards.std().item() == pytest.approx(reward_std, rel=1e-4)
+        else:  # and the same map elsewhere, where it need not have either (here -0.024)
+            assert abs(rewards.mean().item()) > reward_std / 10
 
 
 def test_pool_rebuilds_the_stacks_never_crosses_a_game_end_and_keeps_its_memory_bound():
@@ -212,6 +239,43 @@ def test_pool_rebuilds_the_stacks_never_crosses_a_game_end_and_keeps_its_memory_
     assert round(db_bytes / 2**30, 1) == 1.1 and "1.1 GiB" in help_text
 
 
+def filled_pool(pool_size, num_envs, segment_length, num_steps):
+    """A pool given `num_steps` blank steps per env, no game ends: which starts are valid is up to the ring alone."""
+    pool = SegmentPool(pool_size, num_envs, segment_length, 1)
+    blank = torch.zeros(num_steps, num_envs)
+    pool.add(torch.zeros(num_steps, num_envs, 4, 84, 84, dtype=torch.uint8), blank.long(), blank, blank,
+             torch.zeros(1, num_steps, num_envs))  # fmt: skip
+    return pool
+
+
+def test_pairs_are_two_different_valid_segments_drawn_uniformly():
+    # Few valid starts, as in a small pool: 10 steps kept per env of the 14 played, segments of 6 steps, and a first
+    # stack reaching 3 steps back: steps 7 and 8 of each of the 3 envs. Drawn independently, 1 pair in 6 would be one
+    # segment twice, a query that says nothing.
+    pool = filled_pool(30, 3, 6, 14)
+    starts = pool.valid_starts()
+    assert sorted(map(tuple, starts.tolist())) == [(step, env) for step in (7, 8) for env in range(3)]
+    torch.manual_seed(0)
+    num_pairs = 3000
+    pairs = pool.sample_pairs(num_pairs)
+    assert pairs.shape == (num_pairs, 2, 2)
+    first, second = ([tuple(start) for start in pairs[:, i].tolist()] for i in range(2))
+    duplicates = sum(a == b for a, b in zip(first, second, strict=True))
+    assert duplicates == 0, f"{duplicates} of {num_pairs} pairs are one segment twice"
+    # each segment a valid start, the first uniform over them and the second uniform over the others: each of the 6
+    # starts first about 500 times, each of the 6 x 5 ordered pairs about 100 times (sd 10)
+    valid = set(map(tuple, starts.tolist()))
+    assert set(first) | set(second) <= valid
+    for drawn in (first, second):
+        assert all(abs(drawn.count(start) - num_pairs / 6) < 100 for start in valid), drawn
+    ordered = [(a, b) for a in valid for b in valid if a != b]
+    assert all(abs(sum(pair == p for pair in zip(first, second, strict=True)) - 100) < 50 for p in ordered)
+    # a pool with a single segment still gives pairs (of it twice) rather than failing
+    single = filled_pool(10, 1, 6, 6)
+    assert single.valid_starts().tolist() == [[0, 0]]
+    assert single.sample_pairs(4).tolist() == [[[0, 0], [0, 0]]] * 4
+
+
 def test_schedule_and_the_kept_labels(tmp_path):
     args = Args()
     assert (args.num_labels, args.initial_labels, args.label_buffer_size, args.label_schedule_horizon) == (
@@ -224,6 +288,16 @@ def test_schedule_and_the_kept_labels(tmp_path):
     assert all(a <= b for a, b in zip(wanted, wanted[1:], strict=False))
     # the rate follows 5e6 / (T + 5e6): by T = 5e6, ln 2 / ln 11 of the later labels are asked
     assert labels_wanted(5_000_000, total, 3300, 500, 5e6) == 500 + int(2800 * np.log(2) / np.log(11))
+    # in between, by hand: 500 + floor(2800 ln(1 + T / 5e6) / ln 11), e.g. T = 1M: 2800 x 0.18232 / 2.39790 = 212.90,
+    # 2.5M: x 0.40547 = 473.46, 12.5M: x 1.25276 = 1462.84, 25M: x 1.79176 = 2092.22; from the first rollout of RL
+    # (320 frames: 0.07) to the last before the end (49,999,680: 2799.99), then the whole budget and no more
+    for rl_frames, expected in [(320, 500), (1_000_000, 712), (2_500_000, 973), (12_500_000, 1962),
+                                (25_000_000, 2592), (49_999_680, 3299), (total, 3300), (60_000_000, 3300)]:  # fmt: skip
+        assert labels_wanted(rl_frames, total, 3300, 500, 5e6) == expected, rl_frames
+    # a shorter horizon spends more early: T = 5M of 50M with T0 = 5e5, 2800 ln 11 / ln 101 = 1454.81
+    assert labels_wanted(5_000_000, total, 3300, 500, 5e5) == 1954
+    # initial labels beyond the budget: the budget, all asked before RL
+    assert [labels_wanted(t, total, 300, 500, 5e6) for t in (0, 5_000_000, total)] == [300] * 3
 
     db = Preferences(3000, 1, 3, preference_store(str(tmp_path / "preferences.sqlite"), 1, "pong"))
     for first in range(0, 3300, 150):
@@ -280,6 +354,55 @@ def test_reward_fitter_visits_each_label_once_an_epoch_and_steers_l2_by_the_held
         assert fitter.l2_coef == pytest.approx(expected, rel=1e-6), (ratio, l2, fitter.l2_coef)
         directions += direction.tolist()
     assert directions == [1.0] * 9 + [-1.0] * 9
+
+
+def test_adaptive_l2_steps_by_1_1_the_way_the_loss_ratio_says_within_l2_range():
+    """App. A: L2 up where the held-out loss is above 1.5x the training loss, down below 1.1x, else kept; by the
+    factor 1.1 (once an epoch, RewardFitter.end_epoch), within L2_RANGE times --reward-l2."""
+    bounds = tuple(f * Args().reward_l2 for f in L2_RANGE)
+    assert bounds == pytest.approx((1e-4, 1.0))
+    train = torch.tensor([0.2, 0.6, 0.6, 0.6, 0.6, 0.2])
+    val = torch.tensor([0.5, 0.906, 0.894, 0.666, 0.654, 0.1])  # ratios 2.5, 1.51, 1.49, 1.11, 1.09, 0.5
+    l2 = torch.full((6,), 1e-3)
+    assert adapt_l2(l2, train, val, bounds=bounds).tolist() == pytest.approx(
+        [1.1e-3, 1.1e-3, 1e-3, 1e-3, 1e-3 / 1.1, 1e-3 / 1.1], rel=1e-6)  # fmt: skip
+    # at the bounds: up from near the top stops at it, down from near the bottom too; each bound moves inwards
+    l2 = torch.tensor([0.95, 1.0, 1.05e-4, 1e-4, 1.0, 1e-4])
+    val = torch.tensor([0.5, 0.5, 0.1, 0.1, 0.1, 0.5])  # up, up, down, down, down, up
+    train = torch.full((6,), 0.2)
+    assert adapt_l2(l2, train, val, bounds=bounds).tolist() == pytest.approx(
+        [1.0, 1.0, 1e-4, 1e-4, 1 / 1.1, 1.1e-4], rel=1e-6)  # fmt: skip
+
+
+def test_an_epoch_whose_held_out_loss_is_far_above_the_training_loss_raises_l2(tmp_path):
+    """RewardFitter.end_epoch on three members that prefer every pair's bright first segment alike, no training:
+    member 0 trains on the pairs that say so and holds out those that say the opposite (held-out loss far above
+    its training loss: L2 up by 1.1), member 1 the other way round (down by 1.1), member 2 holds out nothing (kept)."""
+    torch.manual_seed(0)
+    db = Preferences(3000, 1, 3, preference_store(str(tmp_path / "preferences.sqlite"), 1, "pong"))
+    frames = torch.zeros(40, 2, 4, 84, 84, dtype=torch.uint8)
+    frames[:, 0, :, 20:40] = 200
+    db.add(frames, torch.zeros(40, 2, 1, dtype=torch.uint8), torch.ones(40), torch.zeros(40, 2))
+    fitter = RewardFitter(db, Args(), "cpu")
+    ensemble = fitter.reward_ensemble.eval()
+    with torch.no_grad():
+        for member in ensemble.members[1:]:  # the same preferences: the labels below are right or wrong for all
+            member.load_state_dict(ensemble.members[0].state_dict())
+        returns = ensemble.segment_returns(db.frames[:1])[0, 0]
+        for member in ensemble.members:  # confident: segment returns 10 apart, P[bright first] near 0 or 1
+            member[-1].weight.mul_(10 / (returns[0] - returns[1]).abs())
+        returns = ensemble.segment_returns(db.frames[:1])[0, 0]
+    assert (returns[0] - returns[1]).abs().item() == pytest.approx(10, rel=1e-3)
+    agreeing = float(returns[0] > returns[1])
+    db.mu[:30], db.mu[30:40] = agreeing, 1 - agreeing
+    db.counts[:40] = 1.0
+    db.counts[30:40, 0] = 0.0  # member 0 holds out the pairs that disagree with it
+    db.counts[:30, 1] = 0.0  # member 1 holds out the pairs that agree with it
+    assert fitter.l2_coef.tolist() == pytest.approx([Args().reward_l2] * 3)
+    fitter.end_epoch()
+    ratio = (fitter.stats["val_loss"] / fitter.stats["train_loss"]).tolist()
+    assert ratio[0] > 10 and ratio[1] < 0.1 and np.isnan(ratio[2]), ratio
+    assert fitter.l2_coef.tolist() == pytest.approx([1.1e-3, 1e-3 / 1.1, 1e-3], rel=1e-6)
 
 
 @pytest.mark.parametrize("game, penalised", [("Breakout", True), ("Pong", False)])
