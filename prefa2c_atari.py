@@ -909,6 +909,7 @@ if __name__ == "__main__":
         num_new = wanted - num_asked if human is None else human_teacher.num_new(human, wanted, D.num_added)
         if num_new <= 0:
             return 0
+        # the pairs the ensemble disputes most, of --candidate-multiplier times as many drawn (Sec. 2.2.4)
         candidates = pool.sample_pairs(num_new * args.candidate_multiplier)
         picker = dict(query_selection=args.query_selection, diverse_multiplier=args.diverse_multiplier)
         picked = pick_queries(pool, candidates, num_new, batch_size=args.reward_batch_size, **picker)

@@ -766,6 +766,7 @@ if __name__ == "__main__":
         num_new = wanted - num_asked if human is None else human_teacher.num_new(human, wanted, len(D))
         if num_new <= 0:
             return 0
+        # the pairs the ensemble disputes most, of --candidate-multiplier times as many drawn (Sec. 2.2.4)
         num_candidates = num_new * args.candidate_multiplier
         if anchors is None:
             candidates = from_pool.sample_pairs(num_candidates)
