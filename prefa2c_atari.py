@@ -564,8 +564,8 @@ def learned_rewards(reward_ensemble, obs, reward_std):
 
 
 # Segment pool and disagreement picker (Sec. 2.2.4)
-# frames (..., L + 3, 84, 84): each step's newest frame, and the 3 before the first; the others (..., L)
-Segments = namedtuple("Segments", ["frames", "actions", "rewards", "episode_ends"])
+# obs: uint8 frames (..., L + 3, 84, 84), each step's newest frame and the 3 before the first; the others (..., L)
+Segments = namedtuple("Segments", ["obs", "actions", "rewards", "episode_ends"])
 
 
 class SegmentPool:
@@ -635,7 +635,7 @@ class SegmentPool:
         """Observations of steps drawn uniformly from the pool, independently: uint8 (num_steps, 4, 84, 84)."""
         starts = self.valid_starts(length=1)
         segments = self.segments(starts[torch.randint(len(starts), (num_steps,))], length=1)
-        return stack_frames(segments.frames)[:, 0]
+        return stack_frames(segments.obs)[:, 0]
 
     def member_returns(self, starts):
         """Each member's return of the segments at `starts` (..., 2), from the rewards it gave when A2C played
@@ -689,10 +689,11 @@ def oracle_label(true_returns):
     return (torch.sign(true_returns[:, 0] - true_returns[:, 1]) + 1) / 2
 
 
-def oracle_teacher(seg_rewards, pool: SegmentPool):
-    """The oracle's labels of the picked pairs, from their oracle rewards per step (n, 2, L), as `D.add`'s mu; and
-    which pairs were answered (all). A B-Pref teacher (prefrl_utils.teachers) is called the same way."""
-    return oracle_label(seg_rewards.sum(-1)), torch.ones(len(seg_rewards), dtype=torch.bool)
+def oracle_teacher(queries: Segments, pool: SegmentPool):
+    """The oracle's labels of the picked pairs, by their true returns, as `D.add`'s mu; and which pairs were answered
+    (all). A B-Pref teacher (prefrl_utils.teachers) and the human's page (prefrl_utils.human_teacher) are called the
+    same way."""
+    return oracle_label(queries.rewards.sum(-1)), torch.ones(len(queries.rewards), dtype=torch.bool)
 
 
 # A2C (CleanRL's ppo_atari.py Agent, OpenAI baselines' A2C update)
@@ -817,6 +818,8 @@ if __name__ == "__main__":
                 return oracle_rewards(pool.true_rewards[: pool.steps], pool.episode_ends[: pool.steps], end_penalty)
 
             label_queries = bpref_teacher(args, pool_rewards)
+        if human is not None:
+            label_queries = human_teacher.page_teacher(human, clips=lambda queries: queries.obs)
         reward_credit = 0.0  # without --async-reward: pairs the reward model may train on, at reward_pairs_per_step
         logged_rewards = []  # learned and true rewards since the last correlation logged
 
@@ -904,7 +907,7 @@ if __name__ == "__main__":
     def ask_labels(wanted: int) -> int:
         """Asks the teacher the queries the schedule wants by now and adds the answers to D ("can't tell" is dropped,
         Sec. 2.2.1); returns how many were asked. A human gets a few at a time, and answers while RL goes on (Sec.
-        2.1). The true returns are the oracle's, game ends penalised."""
+        2.1). The teacher judges by the oracle's rewards, game ends penalised."""
         D.sync()  # the human's answers, which the page's thread committed since
         num_new = wanted - num_asked if human is None else human_teacher.num_new(human, wanted, D.num_added)
         if num_new <= 0:
@@ -914,16 +917,11 @@ if __name__ == "__main__":
         picker = dict(query_selection=args.query_selection, diverse_multiplier=args.diverse_multiplier)
         picked = pick_queries(pool, candidates, num_new, batch_size=args.reward_batch_size, **picker)
         queries = pool.segments(candidates[picked])
-        seg_rewards = oracle_rewards(queries.rewards, queries.episode_ends, end_penalty)
-        true_returns = seg_rewards.sum(-1)
-        if human is not None:  # the answers come with a later D.sync
-            labels = dict(obs=queries.frames.numpy(), actions=queries.actions.numpy())
-            human_teacher.ask(human, queries.frames.numpy(), **labels, true_returns=true_returns.numpy())
-            return num_new
-        mu, answered = label_queries(seg_rewards, pool)
+        queries = queries._replace(rewards=oracle_rewards(queries.rewards, queries.episode_ends, end_penalty))
+        mu, answered = label_queries(queries, pool)
         if answered.any():
-            labels = dict(obs=queries.frames[answered], actions=queries.actions[answered], mu=mu)
-            D.add(**labels, true_returns=true_returns[answered], teacher=args.teacher)
+            labels = dict(obs=queries.obs[answered], actions=queries.actions[answered], mu=mu)
+            D.add(**labels, true_returns=queries.rewards[answered].sum(-1), teacher=args.teacher)
         return num_new
 
     def fit_reward(pretraining: bool):

@@ -533,10 +533,11 @@ def oracle_label(true_returns):
     return (torch.sign(true_returns[:, 0] - true_returns[:, 1]) + 1) / 2
 
 
-def oracle_teacher(seg_rewards, pool: SegmentPool):
-    """The oracle's labels of the picked pairs, from their true per-step rewards (n, 2, L), as `D.add`'s mu; and which
-    pairs were answered (all). A B-Pref teacher (prefrl_utils.teachers) is called the same way."""
-    return oracle_label(seg_rewards.sum(-1)), torch.ones(len(seg_rewards), dtype=torch.bool)
+def oracle_teacher(queries: Segments, pool: SegmentPool):
+    """The oracle's labels of the picked pairs, by their true returns, as `D.add`'s mu; and which pairs were answered
+    (all). A B-Pref teacher (prefrl_utils.teachers) and the human's page (prefrl_utils.human_teacher) are called the
+    same way."""
+    return oracle_label(queries.rewards.sum(-1)), torch.ones(len(queries.rewards), dtype=torch.bool)
 
 
 # PPO (CleanRL's ppo_continuous_action.py)
@@ -667,6 +668,7 @@ if __name__ == "__main__":
             from prefrl_utils import human_teacher
 
             human = human_teacher.start(args, store)
+            label_queries = human_teacher.page_teacher(human, clips=lambda queries: queries.states)
 
     # ALGO Logic: Storage setup
     obs = torch.zeros((args.num_steps, args.num_envs, obs_dim)).to(device)
@@ -776,16 +778,12 @@ if __name__ == "__main__":
         picker = dict(query_selection=args.query_selection, diverse_multiplier=args.diverse_multiplier, asked_obs=D.obs)
         picked = pick_queries(reward_ensemble, seg_obs, seg_actions, num_new, **picker)
         queries = Segments(*(column[picked] for column in candidates))
-        true_returns = queries.rewards.sum(-1)
-        if human is not None:  # the answers come with a later D.sync
-            labels = dict(obs=queries.obs.numpy(), actions=queries.actions.numpy())
-            human_teacher.ask(human, queries.states.numpy(), **labels, true_returns=true_returns.numpy())
-            return num_new
-        mu, answered = label_queries(queries.rewards, from_pool)
+        mu, answered = label_queries(queries, from_pool)
         if answered.any():
-            told = None if anchors is None else offline.anchor_returns(true_returns)[answered]
+            true_returns = queries.rewards[answered].sum(-1)
+            told = None if anchors is None else offline.anchor_returns(true_returns)
             labels = dict(obs=queries.obs[answered], actions=queries.actions[answered], mu=mu, anchor_returns=told)
-            D.add(**labels, true_returns=true_returns[answered], teacher=args.teacher)
+            D.add(**labels, true_returns=true_returns, teacher=args.teacher)
         return num_new
 
     def log_reward_model():

@@ -6,6 +6,8 @@ them with its next `sync`."""
 import math
 import time
 
+import torch
+
 from prefrl_utils import fail
 
 
@@ -45,11 +47,18 @@ def num_new(teacher, wanted: int, num_labels: int) -> int:
     return min(wanted - num_labels, teacher.max_waiting) - teacher.waiting()
 
 
-def ask(teacher, clips, **payload):
-    """Puts each query on the page: what its clips are drawn from, and what is stored with its answer (the rows of
-    `payload`'s arrays)."""
-    for i, clip in enumerate(clips):
-        teacher.ask({name: column[i] for name, column in payload.items()}, clip)
+def page_teacher(teacher, clips):
+    """The human's page, called as the scripts' `oracle_teacher` is: puts each picked query on the page, with what is
+    stored with its answer (its segments, their true returns); what `clips(queries)` gives is what its clips are drawn
+    from. It answers none now: the page's thread commits each answer, and D's next `sync` loads it."""
+
+    def label(queries, pool):
+        payload = dict(obs=queries.obs, actions=queries.actions, true_returns=queries.rewards.sum(-1))
+        for i, clip in enumerate(clips(queries).numpy()):
+            teacher.ask({name: column[i].numpy() for name, column in payload.items()}, clip)
+        return queries.rewards[:0, 0, 0], torch.zeros(len(queries.rewards), dtype=torch.bool)
+
+    return label
 
 
 def wait_for_labels(teacher, labels, wanted: int, ask_more) -> int:

@@ -37,9 +37,9 @@ def bpref_teacher(args, pool_rewards):
     """The teacher of `--teacher` and the `--teacher-*` flags, called as the scripts' `oracle_teacher` is: on the
     picked pairs' true per-step rewards and the pool, whose true rewards (`pool_rewards(pool)`) scale its thresholds."""
 
-    def label(seg_rewards, pool):
+    def label(queries, pool):
         typical = typical_return(pool_rewards(pool), pool.segment_length)
-        return bpref_label(seg_rewards, typical, **teacher_params(args))
+        return bpref_label(queries.rewards, typical, **teacher_params(args))
 
     return label
 
