@@ -195,9 +195,9 @@ def run_one(args: Args, env_id: str, config: str, seed: int) -> dict:
     if not finished and running and time.time() - (folder / "log.txt").stat().st_mtime < 300:
         print(f"skipped {folder}: its log changed in the last 5 minutes, another process is running it", flush=True)
         return {}
-    # an Atari run (hours) that a session's end stopped continues from its checkpoint; a MuJoCo run starts again,
-    # so that each row is one uninterrupted run
-    checkpoints = list((folder / "runs").glob("*/checkpoint.pt")) if is_atari(env_id) else []
+    # a run that a session's end stopped continues from its checkpoint: an Atari run takes hours, and a MuJoCo run
+    # started late in a session would never finish under a load of two runs and the tests
+    checkpoints = list((folder / "runs").glob("*/checkpoint.pt"))
     if not finished:
         run = command
         if checkpoints:  # the run's folder as seen from cwd=folder, wherever --work points

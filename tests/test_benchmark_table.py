@@ -125,6 +125,32 @@ def test_stochastic_return_plays_whole_standard_env_episodes_with_the_policys_no
 
 
 @pytest.mark.slow
+def test_a_mujoco_grid_run_stopped_by_a_sessions_end_continues_from_its_checkpoint(tmp_path):
+    grid = [sys.executable, str(REPO / "benchmark" / "run.py"), "--envs", "Hopper-v5", "--configs", "env",
+            "--seeds", "1", "--jobs", "1", "--total-timesteps", "8192", "--csv", str(tmp_path / "fig1.csv"),
+            "--work", "work", "--script-flags=--num-steps 512 --eval-episodes 1"]  # fmt: skip
+    log = tmp_path / "work" / "Hopper-v5__env__1" / "log.txt"
+    first = subprocess.Popen(grid, cwd=tmp_path, start_new_session=True, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL)  # fmt: skip
+    deadline = time.time() + 300
+    while not (log.exists() and "global_step=2048, SPS=" in log.read_text()):
+        assert time.time() < deadline and first.poll() is None
+        time.sleep(0.2)
+    os.killpg(first.pid, signal.SIGKILL)  # the runner and its run, as when a session ends
+    first.wait()
+    os.utime(log, (time.time() - 600, time.time() - 600))  # nobody has written to it for 10 minutes
+
+    subprocess.run(grid, cwd=tmp_path, check=True, capture_output=True, timeout=600)
+    text = log.read_text()
+    resumed = re.search(r"resumed .* at global_step=(\d+)", text)
+    assert resumed, text[-2000:]  # before 2026-12-18 the runner started the run again from step 0
+    resumed_at = int(resumed[1])
+    assert 2048 <= resumed_at < 8192 and "done: 8192 steps" in text  # not started again from step 0
+    assert len(list((log.parent / "runs").iterdir())) == 1  # in the same run folder
+    (row,) = load_benchmark("run").read_rows(tmp_path / "fig1.csv")
+    assert int(row["total_timesteps"]) == 8192 and np.isfinite(float(row["final_return_50ep"]))
+
+
 def test_an_atari_grid_run_stopped_by_a_sessions_end_continues_from_its_checkpoint(tmp_path):
     grid = [sys.executable, str(REPO / "benchmark" / "run.py"), "--envs", "PongNoFrameskip-v4", "--configs", "env",
             "--seeds", "1", "--jobs", "1", "--total-timesteps", "6000", "--csv", str(tmp_path / "atari.csv"),
