@@ -151,6 +151,7 @@ def test_a_mujoco_grid_run_stopped_by_a_sessions_end_continues_from_its_checkpoi
     assert int(row["total_timesteps"]) == 8192 and np.isfinite(float(row["final_return_50ep"]))
 
 
+@pytest.mark.slow
 def test_an_atari_grid_run_stopped_by_a_sessions_end_continues_from_its_checkpoint(tmp_path):
     grid = [sys.executable, str(REPO / "benchmark" / "run.py"), "--envs", "PongNoFrameskip-v4", "--configs", "env",
             "--seeds", "1", "--jobs", "1", "--total-timesteps", "6000", "--csv", str(tmp_path / "atari.csv"),
