@@ -56,7 +56,7 @@ def page_teacher(teacher, clips):
         payload = dict(obs=queries.obs, actions=queries.actions, true_returns=queries.rewards.sum(-1))
         for i, clip in enumerate(clips(queries).numpy()):
             teacher.ask({name: column[i].numpy() for name, column in payload.items()}, clip)
-        return queries.rewards[:0, 0, 0], torch.zeros(len(queries.rewards), dtype=torch.bool)
+        return torch.zeros(0), torch.zeros(len(queries.rewards), dtype=torch.bool)  # no label yet, none answered
 
     return label
 

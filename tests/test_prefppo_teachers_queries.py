@@ -342,3 +342,34 @@ def test_resume_keeps_each_members_held_out_pairs(run_script, tmp_path):
     after = torch.load(next(run_dir.glob("*.cleanrl_model")), weights_only=False)["bootstrap_counts"]
     assert 0 < labels_then <= len(after) == len(before) == 12
     assert torch.equal(after[:labels_then], before[:labels_then])
+
+
+def test_the_human_page_is_called_as_the_oracle_is_and_answers_none_until_the_page_does():
+    """`human_teacher.page_teacher`: each picked query goes on the page with its clips' source and what is stored with
+    its answer (both segments, their true returns); nothing is answered now, so ask_labels adds nothing to D."""
+    from prefppo_continuous import Segments, oracle_teacher
+    from prefrl_utils.human_teacher import page_teacher
+
+    class Page:  # labeling.HumanTeacher's `ask`, as the page's queue sees it
+        def __init__(self):
+            self.queue = []
+
+        def ask(self, payload, clip):
+            self.queue.append((payload, clip))
+
+    rewards = torch.arange(3 * 2 * 4, dtype=torch.float32).view(3, 2, 4)
+    queries = Segments(obs=torch.randn(3, 2, 4, 5), actions=torch.randn(3, 2, 4, 1), rewards=rewards,
+                       states=torch.randn(3, 2, 4, 7))  # fmt: skip
+    page = Page()
+    mu, answered = page_teacher(page, clips=lambda picked: picked.states)(queries, pool=None)
+    assert len(mu) == 0 and not answered.any() and len(answered) == 3
+    assert len(page.queue) == 3
+    for i, (payload, clip) in enumerate(page.queue):
+        assert np.array_equal(clip, queries.states[i].numpy())
+        assert np.array_equal(payload["obs"], queries.obs[i].numpy())
+        assert np.array_equal(payload["actions"], queries.actions[i].numpy())
+        assert payload["true_returns"].tolist() == rewards[i].sum(-1).tolist()  # e.g. query 0: 0+1+2+3 and 4+5+6+7
+    assert page.queue[0][0]["true_returns"].tolist() == [6.0, 22.0]
+    # the oracle, called the same way, answers every query, for the segment of higher true return
+    mu, answered = oracle_teacher(queries, pool=None)
+    assert answered.all() and mu.tolist() == [0.0, 0.0, 0.0]
