@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -124,21 +125,27 @@ def test_stochastic_return_plays_whole_standard_env_episodes_with_the_policys_no
     assert not np.allclose(noisy, returns)
 
 
+def stop_like_a_sessions_end(grid: list[str], cwd: Path, log: Path, reached: str) -> None:
+    """Runs the grid command until its run's log shows `reached`, then kills the runner and its run together, as a
+    session's end does, and dates the log 10 minutes back (nobody writing to it)."""
+    runner = subprocess.Popen(grid, cwd=cwd, start_new_session=True, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)  # fmt: skip
+    deadline = time.time() + 300
+    while not (log.exists() and reached in log.read_text()):
+        assert time.time() < deadline and runner.poll() is None
+        time.sleep(0.2)
+    os.killpg(runner.pid, signal.SIGKILL)
+    runner.wait()
+    os.utime(log, (time.time() - 600, time.time() - 600))
+
+
 @pytest.mark.slow
 def test_a_mujoco_grid_run_stopped_by_a_sessions_end_continues_from_its_checkpoint(tmp_path):
     grid = [sys.executable, str(REPO / "benchmark" / "run.py"), "--envs", "Hopper-v5", "--configs", "env",
             "--seeds", "1", "--jobs", "1", "--total-timesteps", "8192", "--csv", str(tmp_path / "fig1.csv"),
             "--work", "work", "--script-flags=--num-steps 512 --eval-episodes 1"]  # fmt: skip
     log = tmp_path / "work" / "Hopper-v5__env__1" / "log.txt"
-    first = subprocess.Popen(grid, cwd=tmp_path, start_new_session=True, stdout=subprocess.DEVNULL,
-                             stderr=subprocess.DEVNULL)  # fmt: skip
-    deadline = time.time() + 300
-    while not (log.exists() and "global_step=2048, SPS=" in log.read_text()):
-        assert time.time() < deadline and first.poll() is None
-        time.sleep(0.2)
-    os.killpg(first.pid, signal.SIGKILL)  # the runner and its run, as when a session ends
-    first.wait()
-    os.utime(log, (time.time() - 600, time.time() - 600))  # nobody has written to it for 10 minutes
+    stop_like_a_sessions_end(grid, tmp_path, log, "global_step=2048, SPS=")
 
     subprocess.run(grid, cwd=tmp_path, check=True, capture_output=True, timeout=600)
     text = log.read_text()
@@ -158,15 +165,7 @@ def test_an_atari_grid_run_stopped_by_a_sessions_end_continues_from_its_checkpoi
             "--work", "work",  # relative, as in the README's commands
             "--script-flags=--num-envs 2 --log-interval 20 --checkpoint-interval 1"]  # fmt: skip
     log = tmp_path / "work" / "PongNoFrameskip-v4__env__1" / "log.txt"
-    first = subprocess.Popen(grid, cwd=tmp_path, start_new_session=True, stdout=subprocess.DEVNULL,
-                             stderr=subprocess.DEVNULL)  # fmt: skip
-    deadline = time.time() + 300
-    while not (log.exists() and "global_step=2000, SPS=" in log.read_text()):
-        assert time.time() < deadline and first.poll() is None
-        time.sleep(1)
-    os.killpg(first.pid, signal.SIGKILL)  # the runner and its run, as when a session ends
-    first.wait()
-    os.utime(log, (time.time() - 600, time.time() - 600))  # nobody has written to it for 10 minutes
+    stop_like_a_sessions_end(grid, tmp_path, log, "global_step=2000, SPS=")
 
     subprocess.run(grid, cwd=tmp_path, check=True, capture_output=True, timeout=600)
     text = log.read_text()
