@@ -3,7 +3,6 @@
 # CNN), trained by synchronous A2C with OpenAI baselines' settings, as in the paper. Mirrors prefppo_continuous.py; the
 # optional machinery (human teacher, B-Pref teachers, the diverse picker, checkpoints) lives in prefrl_utils/.
 import math
-import multiprocessing
 import os
 import random
 import time
@@ -26,6 +25,7 @@ from prefrl_utils.checkpoint import run_folder, save_checkpoint
 from prefrl_utils.checks import ATARI_FLAG_RANGES, check_atari_args, check_atari_env, check_ranges
 from prefrl_utils.options import AtariOptionalArgs, uses_bpref
 from prefrl_utils.preference_db import PreferenceDB
+from prefrl_utils.reward_trainer import RewardTrainerProcess, orphaned
 
 gym.register_envs(ale_py)
 
@@ -488,71 +488,12 @@ def pretrain_reward(fitter: RewardFitter, epochs: int):
             printed = time.time()
 
 
-def orphaned() -> bool:
-    """In the reward trainer's process: whether the A2C process that started it is gone (killed, so that it could not
-    end its daemon children), in which case the trainer ends too."""
-    parent = multiprocessing.parent_process()  # None in the A2C process
-    return parent is not None and not parent.is_alive()
-
-
-def fit_reward_in_background(args, db_path, fitter_state, published_path, pretrain_threads):
-    """The reward trainer's process (Sec. 2.1: reward fitting runs asynchronously with RL). It reads the labels that
-    the A2C process commits to the preference database, pre-trains on the initial ones if `fitter_state` is None,
-    then fits without pause on one thread, publishing a version of the ensemble at once and after every
-    --reward-publish-every minibatches. It ends when the A2C process does."""
-    torch.manual_seed(args.seed + 1)  # a stream of its own: the bootstrap counts and the minibatch order
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+def reward_fitter(args, db_path, device) -> RewardFitter:
+    """What the reward trainer's process fits (prefrl_utils/reward_trainer.py): its own D, read from the database."""
     store = preference_store(db_path, args.segment_length, gym.spec(args.env_id).kwargs["game"])
     D = Preferences(args.label_buffer_size, args.segment_length, args.ensemble_size, store)
     D.sync()
-    fitter = RewardFitter(D, args, device)
-    if fitter_state is None:
-        # RL waits for the pre-training: it may have every core, whatever OMP_NUM_THREADS says (set to 1 for RL)
-        torch.set_num_threads(pretrain_threads)
-        pretrain_reward(fitter, args.pretrain_epochs)
-    else:
-        fitter.load_state_dict(fitter_state)
-    torch.set_num_threads(1)
-    while not orphaned():
-        save_checkpoint(published_path, **fitter.publish())
-        D.sync()
-        for _ in range(args.reward_publish_every):
-            if not fitter.train_minibatch():
-                time.sleep(1.0)  # D is empty: a skipping teacher has dropped every query so far
-
-
-class RewardTrainerProcess:
-    """The reward trainer's process as A2C sees it: `fit_reward_in_background` in a fresh interpreter (spawn: no copy
-    of this process's memory). Its versions come in a file that is replaced whole, so that a trainer killed while it
-    writes cannot leave A2C half a message (a multiprocessing queue can: its reader then blocks for good)."""
-
-    def __init__(self, args, db_path, fitter_state, published_path):
-        if os.path.exists(published_path):
-            os.remove(published_path)  # a version of the run before --resume, older than its checkpoint's
-        self.published_path, self.version, self.mtime = published_path, 0, None
-        trainer_args = (args, db_path, fitter_state, published_path, len(os.sched_getaffinity(0)))
-        self.process = multiprocessing.get_context("spawn").Process(
-            target=fit_reward_in_background, args=trainer_args, daemon=True
-        )
-        self.process.start()
-
-    def latest(self, wait: bool, death_message: str):
-        """The newest version published since the last call, or None; with `wait`, waits for one. A dead trainer
-        ends the run with `death_message`."""
-        while True:
-            mtime = os.stat(self.published_path).st_mtime_ns if os.path.exists(self.published_path) else None
-            if mtime != self.mtime:  # replaced since the last look
-                self.mtime = mtime
-                update = torch.load(self.published_path, weights_only=False)  # about 2 MB: milliseconds
-                if update["version"] > self.version:
-                    self.version = update["version"]
-                    return update
-            if not self.process.is_alive():
-                pid, code = self.process.pid, self.process.exitcode
-                fail(f"the reward trainer (process {pid}) died, exit code {code}; {death_message}")
-            if not wait:
-                return None
-            time.sleep(0.5)
+    return RewardFitter(D, args, device)
 
 
 def learned_rewards(reward_ensemble, obs, reward_std):
@@ -930,7 +871,7 @@ if __name__ == "__main__":
         global trainer, reward_credit
         if args.async_reward:
             if trainer is None:  # at the start of RL, or of a resumed run
-                trainer = RewardTrainerProcess(args, db_path, fitter_state, f"{run_dir}/reward_fitter.pt")
+                trainer = RewardTrainerProcess(reward_fitter, pretrain_reward, args, db_path, fitter_state)
                 torch.set_num_threads(1)  # one thread a process during RL
                 print(f"reward trainer: process {trainer.process.pid}", flush=True)
             death = f"every label is in {db_path}; --resume {run_dir} continues the run from its last checkpoint"

@@ -1,6 +1,7 @@
 """Optional machinery of the preference-learning scripts, as CleanRL keeps `cleanrl_utils/`: none of it is the
-algorithm. Each module is imported by the script only where its feature is used, and written so that both scripts
-(prefppo_continuous.py, prefa2c_atari.py) can share it where the logic is the same.
+algorithm (the reward trainer's process is only its plumbing). Each module is imported by the script only where its
+feature is used, and written so that both scripts (prefppo_continuous.py, prefa2c_atari.py) can share it where the
+logic is the same.
 
 - options: the optional features' flags, which each script's `Args` inherits
 - preference_db: the labels on disk (SQLite), so that a killed run loses none; `--preferences`, `--resume`
@@ -12,6 +13,7 @@ algorithm. Each module is imported by the script only where its feature is used,
 - offline: datasets of recorded steps and anchors (`--offline-dataset`, `--anchor-fraction`, `--save-dataset`)
 - targets: the regression target of Sec. 3.3 (`--reward-loss regression`)
 - evals: the final policy's evaluation on the standard env (`--eval-episodes`)
+- reward_trainer: the Atari reward trainer's own process (`--async-reward`, the default; Sec. 2.1)
 - fixed_horizon: the paper's fixed-horizon episodes, which hide termination (`--fixed-horizon`, MuJoCo)
 """
 
