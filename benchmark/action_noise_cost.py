@@ -1,0 +1,100 @@
+"""What the policy's action noise costs under the learned reward and under the true reward, for a PrefPPO model saved
+with --save-model (issue 22, item 5: does r̂ punish exploration more than the task does, so that PrefPPO's policy
+shrinks its noise?). The final stochastic policy plays `--episodes` episodes; at `--states` of the visited states the
+mean action's step is compared with noisy steps (mu + s * eps, `--draws` draws per noise level s), under r̂(o, a)
+and under the true reward of the same transition, replayed from the saved simulator state. Each change is in units
+of that reward's std over the visited steps (r̂ is normalised; the true reward is not)."""
+
+import dataclasses
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import gymnasium as gym
+import numpy as np
+import torch
+import tyro
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import prefppo_continuous as prefppo  # noqa: E402
+
+
+@dataclasses.dataclass
+class Args:
+    model: str
+    """a `prefppo_continuous.cleanrl_model` of a preference run (--save-model)"""
+    episodes: int = 2
+    """episodes of the final stochastic policy whose states are scored"""
+    states: int = 300
+    """visited states at which noisy actions are replayed"""
+    draws: int = 8
+    """noisy actions per state and noise level"""
+    noise: tuple[float, ...] = (0.1, 0.2, 0.43, 0.7)
+    """the noise levels s (PPO's final action std on Swimmer is about 0.43)"""
+    seed: int = 100
+    """seed of the episodes and the draws"""
+
+
+def noise_cost(args: Args) -> dict[float, tuple[float, float]]:
+    """For each noise level: the mean change of r̂ and of the true reward, each in std of its reward."""
+    model = torch.load(args.model, weights_only=False)
+    fields = {field.name for field in dataclasses.fields(prefppo.Args)}
+    run_args = prefppo.Args(**{name: value for name, value in model["args"].items() if name in fields})
+    env = gym.make(run_args.env_id)
+    sim = env.unwrapped
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    agent = prefppo.Agent(gym.vector.SyncVectorEnv([lambda: gym.make(run_args.env_id)]))
+    agent.load_state_dict(model["agent"])
+    reward_ensemble = prefppo.RewardEnsemble(obs_dim, act_dim, run_args.ensemble_size, run_args.reward_dropout)
+    reward_ensemble.load_state_dict(model["reward_ensemble"])
+    reward_ensemble.eval()
+    obs_rms = model["obs_rms"]
+    if isinstance(obs_rms, dict):  # a model saved before 2026-12-18 keeps the statistics as a dict
+        obs_rms = SimpleNamespace(**obs_rms)
+    low, high = env.action_space.low, env.action_space.high
+    rng = np.random.default_rng(args.seed)
+
+    visited = []  # raw obs, mean action, simulator state
+    for episode in range(args.episodes):
+        raw_obs, _ = env.reset(seed=args.seed + episode)
+        done = False
+        while not done:
+            obs = torch.tensor(prefppo.normalize_obs(raw_obs, obs_rms), dtype=torch.float32)[None]
+            with torch.no_grad():
+                mean_action = agent.actor_mean(obs)[0].numpy()
+            state = (sim.data.qpos.copy(), sim.data.qvel.copy())
+            visited.append((raw_obs.copy(), np.clip(mean_action, low, high), *state))
+            action = mean_action + agent.actor_logstd.exp()[0].detach().numpy() * rng.standard_normal(act_dim)
+            raw_obs, _, terminated, truncated, _ = env.step(np.clip(action, low, high))
+            done = terminated or truncated
+
+    def true_reward(state, action):
+        sim.set_state(state[2], state[3])
+        return env.step(np.clip(action, low, high))[1]
+
+    def learned_reward(raw_obs, actions):
+        with torch.no_grad():
+            return reward_ensemble(torch.tensor(raw_obs, dtype=torch.float32), torch.tensor(actions)).numpy()
+
+    picked = [visited[i] for i in rng.choice(len(visited), size=min(args.states, len(visited)), replace=False)]
+    raw_obs, mean_actions = np.stack([v[0] for v in picked]), np.stack([v[1] for v in picked]).astype(np.float32)
+    learned_std = learned_reward(np.stack([v[0] for v in visited]), np.stack([v[1] for v in visited])).std()
+    learned_base = learned_reward(raw_obs, mean_actions)
+    true_base = np.array([true_reward(state, state[1]) for state in picked])
+    costs = {}
+    for noise in args.noise:
+        learned_change, true_change = [], []
+        for _ in range(args.draws):
+            actions = np.clip(mean_actions + noise * rng.standard_normal(mean_actions.shape), low, high)
+            learned_change.append((learned_reward(raw_obs, actions.astype(np.float32)) - learned_base).mean())
+            true_rewards = [true_reward(state, action) for state, action in zip(picked, actions, strict=True)]
+            true_change.append(np.mean(true_rewards) - true_base.mean())
+        costs[noise] = (np.mean(learned_change) / learned_std, np.mean(true_change) / true_base.std())
+    print(f"{args.model}: {len(visited)} steps, final action std {agent.actor_logstd.exp().mean().item():.3f}")
+    for noise, (learned, true) in costs.items():
+        print(f"noise {noise:.2f}: r̂ {learned:+.3f} std, true reward {true:+.3f} std")
+    return costs
+
+
+if __name__ == "__main__":
+    noise_cost(tyro.cli(Args))
