@@ -209,11 +209,6 @@ def oracle_rewards(true_rewards, episode_ends, end_penalty):
     return true_rewards - end_penalty * episode_ends.float()
 
 
-def oracle_returns(true_rewards, episode_ends, end_penalty):
-    """What the oracle ranks segments by: their oracle rewards summed; (..., L) -> (...)."""
-    return oracle_rewards(true_rewards, episode_ends, end_penalty).sum(-1)
-
-
 # Reward ensemble (Sec. 2.2.3, App. A.2)
 def stack_frames(seg_frames):
     """A segment's observations from its L + 3 frames: (..., L + 3, 84, 84) -> (..., L, 4, 84, 84)."""

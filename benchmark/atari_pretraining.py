@@ -23,7 +23,7 @@ from prefa2c_atari import (  # noqa: E402
     make_env,
     oracle_end_penalty,
     oracle_label,
-    oracle_returns,
+    oracle_rewards,
     preference_store,
 )
 
@@ -73,7 +73,7 @@ if __name__ == "__main__":
     pool = SegmentPool(4 * total_pairs * args.segment_length, args.num_envs, args.segment_length, 1)
     random_play(args.env_id, args.num_envs, pool.capacity, pool, options.seed)
     frames, actions, rewards, ends = pool.segments(pool.sample_pairs(total_pairs))
-    returns = oracle_returns(rewards, ends, penalty)
+    returns = oracle_rewards(rewards, ends, penalty).sum(-1)
     mu = oracle_label(returns)
     Path(options.db).unlink(missing_ok=True)
     store = preference_store(options.db, args.segment_length, game)

@@ -33,7 +33,7 @@ from prefa2c_atari import (
     make_env,
     oracle_end_penalty,
     oracle_label,
-    oracle_returns,
+    oracle_rewards,
     preference_loss,
     preference_store,
     stack_frames,
@@ -425,7 +425,7 @@ def test_oracle_penalises_game_ends_except_in_pong(game, penalised):
     end = pool.episode_ends[:, 0].nonzero().item()
     starts = torch.tensor([[[end - length + 1, 0], [end - 2 * length, 0]]])  # ends with the game, and one before
     _, _, seg_rewards, seg_ends = pool.segments(starts)
-    returns = oracle_returns(seg_rewards, seg_ends, penalty)
+    returns = oracle_rewards(seg_rewards, seg_ends, penalty).sum(-1)
     assert returns.tolist() == [[seg_rewards[0, 0].sum().item() - penalty, seg_rewards[0, 1].sum().item()]]
     if penalised:  # a game over is worse than anything a random player scores in the other clip
         assert oracle_label(returns).item() == 0.0
@@ -546,7 +546,7 @@ def fresh_pair_accuracy(reward_ensembles, num_pairs=1000, segment_length=10, see
     torch.manual_seed(seed)
     pairs = pool.sample_pairs(num_pairs)
     _, _, rewards, ends = pool.segments(pairs)
-    mu = oracle_label(oracle_returns(rewards, ends, oracle_end_penalty("PongNoFrameskip-v4", None)))
+    mu = oracle_label(oracle_rewards(rewards, ends, oracle_end_penalty("PongNoFrameskip-v4", None)).sum(-1))
     decided = mu != 0.5
     every_step = pool.valid_starts(length=1)
     step, env = every_step.unbind(-1)
