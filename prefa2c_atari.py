@@ -511,9 +511,6 @@ class SegmentPool:
     It also keeps each member's reward for the step, as computed for A2C when the step was played, so that the
     disagreement picker needs no convnet pass of its own (it was 17% of the A2C process's time, NOTEBOOK)."""
 
-    # frame, stack depth, action, true reward, episode end; then 4 bytes per ensemble member
-    BYTES_PER_STEP = FRAME_SIZE * FRAME_SIZE + 1 + 1 + 4 + 1
-
     def __init__(self, pool_size: int, num_envs: int, segment_length: int, ensemble_size: int):
         self.capacity, self.segment_length = pool_size // num_envs, segment_length  # steps per env
         self.frames = torch.empty(self.capacity, num_envs, FRAME_SIZE, FRAME_SIZE, dtype=torch.uint8)  # lazily
@@ -524,11 +521,6 @@ class SegmentPool:
         self.member_rewards = torch.zeros(self.capacity, num_envs, ensemble_size)
         self.steps = 0  # added per env, ever
         self.next_depth = torch.zeros(num_envs, dtype=torch.uint8)  # the first observation follows a reset
-
-    @property
-    def nbytes(self):
-        tensors = (self.frames, self.depth, self.actions, self.true_rewards, self.episode_ends, self.member_rewards)
-        return sum(t.nbytes for t in tensors)
 
     def add(self, obs, actions, true_rewards, episode_ends, member_rewards):
         """One rollout: uint8 stacks (T, E, 4, 84, 84), actions, true rewards and episode ends (T, E), and each

@@ -191,12 +191,21 @@ def test_a2c_reward_is_one_affine_map_of_the_members_fitted_on_other_steps_with_
             assert abs(rewards.mean().item()) > reward_std / 10
 
 
+# a pool step: frame, stack depth, action, true reward, episode end; then 4 bytes per ensemble member
+POOL_BYTES_PER_STEP = 84 * 84 + 1 + 1 + 4 + 1
+
+
+def pool_nbytes(pool: SegmentPool) -> int:
+    tensors = (pool.frames, pool.depth, pool.actions, pool.true_rewards, pool.episode_ends, pool.member_rewards)
+    return sum(t.nbytes for t in tensors)
+
+
 def test_pool_rebuilds_the_stacks_never_crosses_a_game_end_and_keeps_its_memory_bound():
     envs, obs = vector_env("BreakoutNoFrameskip-v4", 2, hide_episode_ends=True, seed=1)
     length, pool_size = 25, 400  # 200 steps per env, fewer than played
     pool = SegmentPool(pool_size, 2, length, 3)
-    nbytes = pool.nbytes
-    assert nbytes <= pool_size * (SegmentPool.BYTES_PER_STEP + 4 * 3)
+    nbytes = pool_nbytes(pool)
+    assert nbytes <= pool_size * (POOL_BYTES_PER_STEP + 4 * 3)
     assert len(pool.valid_starts()) == 0  # nothing to cut from an empty pool, as after --resume
     stacks, actions, ends, member_rewards = [], [], [], []
     for _ in range(120):
@@ -210,7 +219,7 @@ def test_pool_rebuilds_the_stacks_never_crosses_a_game_end_and_keeps_its_memory_
             member_rewards[-1],
         )
         stacks.append(rollout), actions.append(rollout_actions), ends.append(rollout_ends)
-        assert pool.nbytes == nbytes
+        assert pool_nbytes(pool) == nbytes
         assert (len(pool.valid_starts()) > 0) == (pool.steps >= length)  # a whole segment from 25 steps on
     stacks, actions, ends = np.concatenate(stacks), np.concatenate(actions), np.concatenate(ends)
     assert ends[-pool.capacity :].sum() >= 1  # the kept steps hold a game end
@@ -232,7 +241,7 @@ def test_pool_rebuilds_the_stacks_never_crosses_a_game_end_and_keeps_its_memory_
 
     help_text = subprocess.run([sys.executable, str(REPO / "prefa2c_atari.py"), "--help"], capture_output=True,
                                text=True, env=dict(os.environ, COLUMNS="400"), check=True).stdout  # fmt: skip
-    step_bytes = SegmentPool.BYTES_PER_STEP + 4 * Args.ensemble_size
+    step_bytes = POOL_BYTES_PER_STEP + 4 * Args.ensemble_size
     assert step_bytes == 7075 and "7,075 bytes with 3 members" in help_text
     assert round(Args.pool_size * step_bytes / 2**20) == 169 and "169 MiB" in help_text
     db_bytes = Args.label_buffer_size * 2 * (Args.segment_length + 3) * 84 * 84
