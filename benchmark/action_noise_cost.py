@@ -35,22 +35,33 @@ class Args:
     """seed of the episodes and the draws"""
 
 
-def noise_cost(args: Args) -> dict[float, tuple[float, float]]:
-    """For each noise level: the mean change of r̂ and of the true reward, each in std of its reward."""
-    model = torch.load(args.model, weights_only=False)
+def load_model(path: str):
+    """A --save-model file of prefppo_continuous.py: its arguments, policy, reward ensemble (None for PPO's) and the
+    policy's observation statistics."""
+    model = torch.load(path, weights_only=False)
     fields = {field.name for field in dataclasses.fields(prefppo.Args)}
     run_args = prefppo.Args(**{name: value for name, value in model["args"].items() if name in fields})
-    env = gym.make(run_args.env_id)
-    sim = env.unwrapped
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    agent = prefppo.Agent(gym.vector.SyncVectorEnv([lambda: gym.make(run_args.env_id)]))
+    envs = gym.vector.SyncVectorEnv([lambda: gym.make(run_args.env_id)])
+    obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
+    agent = prefppo.Agent(envs)
     agent.load_state_dict(model["agent"])
-    reward_ensemble = prefppo.RewardEnsemble(obs_dim, act_dim, run_args.ensemble_size, run_args.reward_dropout)
-    reward_ensemble.load_state_dict(model["reward_ensemble"])
-    reward_ensemble.eval()
+    reward_ensemble = None
+    if "reward_ensemble" in model:
+        reward_ensemble = prefppo.RewardEnsemble(obs_dim, act_dim, run_args.ensemble_size, run_args.reward_dropout)
+        reward_ensemble.load_state_dict(model["reward_ensemble"])
+        reward_ensemble.eval()
     obs_rms = model["obs_rms"]
     if isinstance(obs_rms, dict):  # a model saved before 2026-12-18 keeps the statistics as a dict
         obs_rms = SimpleNamespace(**obs_rms)
+    return run_args, agent, reward_ensemble, obs_rms
+
+
+def noise_cost(args: Args) -> dict[float, tuple[float, float]]:
+    """For each noise level: the mean change of r̂ and of the true reward, each in std of its reward."""
+    run_args, agent, reward_ensemble, obs_rms = load_model(args.model)
+    env = gym.make(run_args.env_id)
+    sim = env.unwrapped
+    act_dim = env.action_space.shape[0]
     low, high = env.action_space.low, env.action_space.high
     rng = np.random.default_rng(args.seed)
 
