@@ -25,9 +25,9 @@ class Args:
     """a `prefppo_continuous.cleanrl_model` of a preference run (--save-model)"""
     episodes: int = 2
     """episodes of the final stochastic policy whose states are scored"""
-    states: int = 300
+    states: int = 1000
     """visited states at which noisy actions are replayed"""
-    draws: int = 8
+    draws: int = 16
     """noisy actions per state and noise level"""
     noise: tuple[float, ...] = (0.1, 0.2, 0.43, 0.7)
     """the noise levels s (PPO's final action std on Swimmer is about 0.43)"""
@@ -56,28 +56,38 @@ def load_model(path: str):
     return run_args, agent, reward_ensemble, obs_rms
 
 
-def noise_cost(args: Args) -> dict[float, tuple[float, float]]:
-    """For each noise level: the mean change of r̂ and of the true reward, each in std of its reward."""
-    run_args, agent, reward_ensemble, obs_rms = load_model(args.model)
-    env = gym.make(run_args.env_id)
-    sim = env.unwrapped
-    act_dim = env.action_space.shape[0]
-    low, high = env.action_space.low, env.action_space.high
-    rng = np.random.default_rng(args.seed)
-
-    visited = []  # raw obs, mean action, simulator state
-    for episode in range(args.episodes):
-        raw_obs, _ = env.reset(seed=args.seed + episode)
+def play(env, agent, obs_rms, episodes: int, seed: int):
+    """The stochastic policy's steps over whole episodes: raw obs, mean and executed action, true reward, and the
+    simulator state the step starts from."""
+    sim, low, high = env.unwrapped, env.action_space.low, env.action_space.high
+    for episode in range(episodes):
+        raw_obs, _ = env.reset(seed=seed + episode)
         done = False
         while not done:
             obs = torch.tensor(prefppo.normalize_obs(raw_obs, obs_rms), dtype=torch.float32)[None]
             with torch.no_grad():
+                action = agent.get_action_and_value(obs)[0][0].numpy()
                 mean_action = agent.actor_mean(obs)[0].numpy()
-            state = (sim.data.qpos.copy(), sim.data.qvel.copy())
-            visited.append((raw_obs.copy(), np.clip(mean_action, low, high), *state))
-            action = mean_action + agent.actor_logstd.exp()[0].detach().numpy() * rng.standard_normal(act_dim)
-            raw_obs, _, terminated, truncated, _ = env.step(np.clip(action, low, high))
+            step = dict(raw_obs=raw_obs.copy(), mean_action=np.clip(mean_action, low, high), qpos=sim.data.qpos.copy())
+            step.update(qvel=sim.data.qvel.copy(), action=np.clip(action, low, high))
+            raw_obs, reward, terminated, truncated, _ = env.step(step["action"])
             done = terminated or truncated
+            yield step | dict(reward=reward)
+
+
+def noise_cost(args: Args) -> dict[float, tuple[float, float]]:
+    """For each noise level: the mean change of r̂ and of the true reward, each in std of its reward."""
+    torch.manual_seed(args.seed)  # the policy's action noise
+    run_args, agent, reward_ensemble, obs_rms = load_model(args.model)
+    env = gym.make(run_args.env_id)
+    sim = env.unwrapped
+    low, high = env.action_space.low, env.action_space.high
+    rng = np.random.default_rng(args.seed)
+
+    visited = [  # raw obs, mean action, simulator state
+        (step["raw_obs"], step["mean_action"], step["qpos"], step["qvel"])
+        for step in play(env, agent, obs_rms, args.episodes, args.seed)
+    ]
 
     def true_reward(state, action):
         sim.set_state(state[2], state[3])

@@ -13,9 +13,7 @@ import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from action_noise_cost import load_model  # noqa: E402
-
-import prefppo_continuous as prefppo  # noqa: E402
+from action_noise_cost import load_model, play  # noqa: E402
 
 
 @dataclasses.dataclass
@@ -33,28 +31,18 @@ class Args:
 def cross_policy_reward(args: Args) -> dict[str, tuple[float, float]]:
     """Per policy: the true reward and r̂ per step, averaged over its episodes."""
     torch.set_num_threads(1)
+    torch.manual_seed(args.seed)  # the policies' action noise
     run_args, _, reward_ensemble, _ = load_model(args.reward_model)
     env = gym.make(run_args.env_id)
-    low, high = env.action_space.low, env.action_space.high
     scores = {}
     for path in args.policies:
         _, agent, _, obs_rms = load_model(path)
-        raw_obs_seen, actions_seen, true_rewards = [], [], []
-        for episode in range(args.episodes):
-            raw_obs, _ = env.reset(seed=args.seed + episode)
-            done = False
-            while not done:
-                obs = torch.tensor(prefppo.normalize_obs(raw_obs, obs_rms), dtype=torch.float32)[None]
-                with torch.no_grad():
-                    action = np.clip(agent.get_action_and_value(obs)[0][0].numpy(), low, high)
-                raw_obs_seen.append(raw_obs)
-                actions_seen.append(action)
-                raw_obs, reward, terminated, truncated, _ = env.step(action)
-                true_rewards.append(reward)
-                done = terminated or truncated
+        steps = list(play(env, agent, obs_rms, args.episodes, args.seed))
+        raw_obs_seen, actions_seen = [step["raw_obs"] for step in steps], [step["action"] for step in steps]
+        true_rewards = [step["reward"] for step in steps]
         with torch.no_grad():
-            steps = torch.tensor(np.array(raw_obs_seen), dtype=torch.float32)
-            learned = reward_ensemble(steps, torch.tensor(np.array(actions_seen), dtype=torch.float32)).mean().item()
+            obs = torch.tensor(np.array(raw_obs_seen), dtype=torch.float32)
+            learned = reward_ensemble(obs, torch.tensor(np.array(actions_seen), dtype=torch.float32)).mean().item()
         scores[path] = (float(np.mean(true_rewards)), learned)
         print(f"{path}: true reward {np.mean(true_rewards):.4f} a step, r̂ {learned:+.3f} a step")
     return scores
