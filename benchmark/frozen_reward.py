@@ -1,10 +1,11 @@
 """Diagnostic behind NOTEBOOK.md's frozen-r̂ runs: is PrefPPO's gap to PPO in learning the reward online, in the
 reward itself, or in the rest of the run? Runs prefppo_continuous.py unchanged except that from the first RL step on,
 PPO is paid the reward of a finished run's reward ensemble, loaded from its checkpoint and fixed, normalisation
-included; or, with `--oracle`, the oracle's own per-step reward, the best any r̂ could do in this run. The teacher is
-still asked and the live ensemble still trained, so the run costs what a PrefPPO run costs; only what PPO is paid
-differs. With `--random-phase-only`, nothing of preference learning is left but the random-policy phase before RL: no
-teacher, no reward model, and PPO paid the env's own reward, as `--reward-source env` pays it.
+included (with `--renormalize`, centred and scaled on each rollout instead, as the live r̂ is on a task that never
+ends, such as Swimmer); or, with `--oracle`, the oracle's own per-step reward, the best any r̂ could do in this run.
+The teacher is still asked and the live ensemble still trained, so the run costs what a PrefPPO run costs; only what
+PPO is paid differs. With `--random-phase-only`, nothing of preference learning is left but the random-policy phase
+before RL: no teacher, no reward model, and PPO paid the env's own reward, as `--reward-source env` pays it.
 
     python benchmark/frozen_reward.py --checkpoint benchmark/work/Hopper-v5__pref1400__1/runs/*/checkpoint.pt \\
         --env-id Hopper-v5 --seed 1 --exp-name frozen
@@ -36,6 +37,9 @@ if __name__ == "__main__":
     paid.add_argument(
         "--random-phase-only", action="store_true", help="no teacher, no reward model: PPO on the env's own reward"
     )
+    parser.add_argument(
+        "--renormalize", action="store_true", help="with --checkpoint: refit r̂'s normalisation on every rollout"
+    )
     options, args = parser.parse_known_args()  # the rest goes to prefppo_continuous.py
     if options.checkpoint and not options.checkpoint.is_file():
         parser.error(f"--checkpoint {options.checkpoint}: no such file; give a run's runs/<run>/checkpoint.pt")
@@ -63,6 +67,8 @@ if __name__ == "__main__":
         frozen.load_state_dict(checkpoint["reward_ensemble"])
 
         def frozen_reward(obs, actions):
+            if options.renormalize:  # centred and scaled on each rollout, as the live r̂ is on a task that never ends
+                return frozen.to(obs.device).fit_normalization(obs, actions, center=True)
             return frozen.to(obs.device)(obs, actions)
 
     with tempfile.TemporaryDirectory() as folder:
