@@ -8,7 +8,6 @@ of that reward's std over the visited steps (r̂ is normalised; the true reward 
 import dataclasses
 import sys
 from pathlib import Path
-from types import SimpleNamespace
 
 import gymnasium as gym
 import numpy as np
@@ -16,6 +15,8 @@ import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from final_reward import saved_obs_rms  # noqa: E402
+
 import prefppo_continuous as prefppo  # noqa: E402
 
 
@@ -50,10 +51,7 @@ def load_model(path: str):
         reward_ensemble = prefppo.RewardEnsemble(obs_dim, act_dim, run_args.ensemble_size, run_args.reward_dropout)
         reward_ensemble.load_state_dict(model["reward_ensemble"])
         reward_ensemble.eval()
-    obs_rms = model["obs_rms"]
-    if isinstance(obs_rms, dict):  # a model saved before 2026-12-18 keeps the statistics as a dict
-        obs_rms = SimpleNamespace(**obs_rms)
-    return run_args, agent, reward_ensemble, obs_rms
+    return run_args, agent, reward_ensemble, saved_obs_rms(model["obs_rms"])
 
 
 def play(env, agent, obs_rms, episodes: int, seed: int):

@@ -25,6 +25,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import prefppo_continuous as prefppo  # noqa: E402
 
 
+def saved_obs_rms(obs_rms) -> RunningMeanStd:
+    """The policy's observation statistics of a checkpoint or --save-model file; a file of before 2026-12-18 keeps
+    them as a dict."""
+    if not isinstance(obs_rms, dict):
+        return obs_rms
+    statistics = RunningMeanStd(shape=obs_rms["mean"].shape)
+    statistics.mean, statistics.var, statistics.count = (obs_rms[k] for k in ("mean", "var", "count"))
+    return statistics
+
+
 def affine_fit(oracle: np.ndarray, r_hat: np.ndarray) -> tuple[float, float, float]:
     """Least squares r̂ ≈ slope · (oracle + offset): slope, offset (in the oracle's units) and the correlation."""
     slope = np.cov(oracle, r_hat, bias=True)[0, 1] / oracle.var()
@@ -79,12 +89,7 @@ if __name__ == "__main__":
     torch.set_num_threads(1)
     for path in options.checkpoints:
         checkpoint = torch.load(path, weights_only=False, map_location="cpu")
-        if isinstance(
-            checkpoint["obs_rms"], dict
-        ):  # a --save-model file of before 2026-12-18: its statistics as a dict
-            obs_rms = RunningMeanStd(shape=checkpoint["obs_rms"]["mean"].shape)
-            obs_rms.mean, obs_rms.var, obs_rms.count = (checkpoint["obs_rms"][k] for k in ("mean", "var", "count"))
-            checkpoint["obs_rms"] = obs_rms
+        checkpoint["obs_rms"] = saved_obs_rms(checkpoint["obs_rms"])
         env_id = checkpoint["args"]["env_id"]
         envs = gym.vector.SyncVectorEnv(
             [prefppo.make_env(env_id, 0, False, "final_reward", False, oracle_reward=True)],
