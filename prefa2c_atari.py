@@ -839,7 +839,7 @@ if __name__ == "__main__":
         Sec. 2.2.1); returns how many were asked. A human gets a few at a time, and answers while RL goes on (Sec.
         2.1). The teacher judges by the oracle's rewards, game ends penalised."""
         D.sync()  # the human's answers, which the page's thread committed since
-        num_new = wanted - num_asked if human is None else human_teacher.num_new(human, wanted, D.num_added)
+        num_new = wanted - num_asked if human is None else human_teacher.num_new(human, wanted, D.store)
         if num_new <= 0:
             return 0
         # the pairs the ensemble disputes most, of --candidate-multiplier times as many drawn (Sec. 2.2.4)

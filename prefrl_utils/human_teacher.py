@@ -42,9 +42,12 @@ def start(args, store, make_renderer=None):
     return teacher
 
 
-def num_new(teacher, wanted: int, num_labels: int) -> int:
-    """How many queries to add to the page: a few waiting at most, so that the rater gets fresh ones, no backlog."""
-    return min(wanted - num_labels, teacher.max_waiting) - teacher.waiting()
+def num_new(teacher, wanted: int, store) -> int:
+    """How many queries to add to the page: a few waiting at most, so that the rater gets fresh ones, no backlog.
+    The waiting ones are counted before the labels in the preference database `store`: an answer the page commits in
+    between then counts twice (one query fewer now), never zero times (one more than the schedule wants)."""
+    waiting = teacher.waiting()
+    return min(wanted - len(store), teacher.max_waiting) - waiting
 
 
 def page_teacher(teacher, clips):

@@ -15,6 +15,7 @@ import time
 import urllib.error
 import urllib.request
 from pathlib import Path
+from types import SimpleNamespace
 
 import gymnasium as gym
 import imageio.v3 as iio
@@ -25,6 +26,8 @@ from conftest import REPO, assert_one_line_error, stored_preferences
 
 import labeling
 from prefppo_continuous import RewardEnsemble, make_env, preference_store
+from prefrl_utils import human_teacher
+from prefrl_utils.preference_db import PreferenceDB
 from prefrl_utils.render import SegmentRenderer
 
 # 16 labels: 4 before RL starts, from two random-policy rollouts of 128 steps (2 x 30 steps x 4 segments); then RL.
@@ -323,3 +326,47 @@ def test_the_page_guide_is_the_tasks_or_the_flags_or_says_there_is_none():
                    "InvertedDoublePendulum", "BeamRider", "Breakout", "Enduro", "Pong", "Qbert", "Seaquest",
                    "SpaceInvaders"]  # fmt: skip
     assert sorted(labeling.GUIDES) == sorted(paper_tasks)  # the paper's 8 MuJoCo tasks and 7 Atari games
+
+
+def test_an_answer_committed_while_the_script_counts_asks_no_query_beyond_the_schedule(tmp_path, monkeypatch):
+    # the page's thread commits answers while RL asks: whichever of the two counts (queries waiting, labels on disk) the
+    # script reads first, an answer committed right after it must not free a slot on the page for a query the schedule
+    # does not want yet (CI once saw the fifth query asked at RL step 110 instead of 420)
+    store = preference_store(str(tmp_path / "preferences.sqlite"), SEGMENT, OBS_DIM, ACT_DIM)
+    page_flags = dict(label_guide=None, label_host="127.0.0.1", label_port=0, num_labels=4)
+    flags = SimpleNamespace(env_id="HalfCheetah-v5", **page_flags)
+    black = np.zeros((4, 16, 16, 3), np.uint8)
+    page = human_teacher.start(flags, store, make_renderer=lambda: lambda side: (black, 15.0))
+    payload = dict(obs=np.zeros((2, SEGMENT, OBS_DIM), np.float32), actions=np.zeros((2, SEGMENT, ACT_DIM), np.float32))
+    page.ask(payload | dict(true_returns=np.zeros(2, np.float32)), ("left clip", "right clip"))
+    deadline = time.time() + 60
+    while not page.ready and time.time() < deadline:
+        time.sleep(0.1)
+    (query_id,) = page.ready
+
+    def answer_once():
+        if not store_rows():
+            body = json.dumps({"id": query_id, "answer": "left"}).encode()
+            request = urllib.request.Request(page.url + "/api/answer", body, {"Content-Type": "application/json"})
+            with urllib.request.urlopen(request, timeout=30) as reply:
+                assert json.loads(reply.read()) == {"saved": True, "id": query_id}
+
+    def store_rows():
+        with sqlite3.connect(store.path) as con:
+            return con.execute("SELECT COUNT(*) FROM labels").fetchone()[0]
+
+    def answered_after(count):
+        def counted(*args):
+            result = count(*args)
+            answer_once()
+            return result
+
+        return counted
+
+    monkeypatch.setattr(page, "waiting", answered_after(page.waiting))
+    monkeypatch.setattr(PreferenceDB, "__len__", answered_after(PreferenceDB.__len__))
+    assert human_teacher.num_new(page, wanted=1, store=store) <= 0  # 1 wanted: 1 waiting, then 1 answered
+    assert store_rows() == 1
+    assert human_teacher.num_new(page, wanted=1, store=store) == 0
+    assert human_teacher.num_new(page, wanted=2, store=store) == 1
+    page.close()
