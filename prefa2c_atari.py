@@ -744,10 +744,8 @@ if __name__ == "__main__":
         if uses_bpref(args):
             from prefrl_utils.teachers import bpref_teacher
 
-            def pool_rewards(pool):  # what B-Pref's thresholds scale with: the oracle's rewards in the pool
-                return oracle_rewards(pool.true_rewards[: pool.steps], pool.episode_ends[: pool.steps], end_penalty)
-
-            label_queries = bpref_teacher(args, pool_rewards)
+            # B-Pref's thresholds scale with the pool's score, not the end penalty: rare game ends would outweigh it
+            label_queries = bpref_teacher(args, lambda pool: pool.true_rewards[: pool.steps])
         if human is not None:
             label_queries = human_teacher.page_teacher(human, clips=lambda queries: queries.obs)
         reward_credit = 0.0  # without --async-reward: pairs the reward model may train on, at reward_pairs_per_step

@@ -90,6 +90,13 @@ def test_ablations_teachers_and_diverse_queries_run(run_script, tmp_path):
                "--exp-name", "mistake")  # fmt: skip
     logged = scalars(next((tmp_path / "runs").glob("*mistake*")))
     assert logged["reward/queries"][-1] == 10 and logged["reward/labels"][-1] == 10  # a mistaken label is a label
+    # B-Pref's skip threshold scales with the pool's score per step, not with the oracle's end penalty, which made it
+    # negative wherever a game had ended (a threshold <= 0 skips nothing): 9 of 10 labelled then. Random Qbert scores
+    # often and its games end within 2,000 steps; the pool holds them all
+    qbert = ["--env-id", "QbertNoFrameskip-v4", "--pool-size", "2000", "--num-labels", "10", "--initial-labels", "4"]
+    run_script("prefa2c_atari.py", *TINY, *qbert, "--teacher", "skip", "--teacher-skip", "0.5", "--exp-name", "skip")
+    logged = scalars(next((tmp_path / "runs").glob("*skip*")))
+    assert logged["reward/queries"][-1] == 10 and 0 < logged["reward/labels"][-1] <= 7
 
 
 @pytest.mark.parametrize(
