@@ -232,7 +232,7 @@ class RewardEnsemble(nn.Module):
 
     def __init__(self, obs_dim: int, act_dim: int, ensemble_size: int, dropout: float):
         super().__init__()
-        k, d = ensemble_size, obs_dim + act_dim
+        k, d = ensemble_size, obs_dim + 2 * act_dim
         self.net = nn.Sequential(
             EnsembleLinear(k, d, 64),
             nn.LeakyReLU(0.01),
@@ -251,16 +251,22 @@ class RewardEnsemble(nn.Module):
         """Standardises each input dimension on the given steps, once: raw dimensions differ up to 100x in scale
         (Reacher), while initialisation, Adam and L2 treat every weight alike. Fixed after, so that a stored segment
         means the same for the whole run."""
-        steps = torch.cat([obs, actions], -1).flatten(0, -2)
+        steps = self.inputs(obs, actions).flatten(0, -2)
         steps = steps[~steps.isnan().any(-1)]
         std = steps.std(0)
         self.input_mean, self.input_std = steps.mean(0), torch.where(std > 1e-6, std, 1.0)
+
+    @staticmethod
+    def inputs(obs, actions):
+        """(o, a, a²): from (o, a) alone the net learns no control cost (Ant: correlation 0.2 with 2,800 labels of
+        the control cost only, 0.9 with a²), and the policy then saturates its actions (NOTEBOOK, Ant)."""
+        return torch.cat([obs, actions, actions.square()], -1)
 
     def member_rewards(self, obs, actions):
         """Per-step reward of every member: (..., D) -> (K, ...). A NaN observation is a step in the absorbing state
         after the episode ended, which earns 0 (as the env's reward does): this pins the learned reward's offset."""
         alive = ~obs.isnan().any(-1)
-        x = (torch.cat([obs, actions], -1) - self.input_mean) / self.input_std
+        x = (self.inputs(obs, actions) - self.input_mean) / self.input_std
         rewards = x.new_zeros(len(self.member_mean), *x.shape[:-1])
         rewards[:, alive] = self.net(x[alive]).squeeze(-1)
         return rewards

@@ -161,12 +161,14 @@ PAPER_TASKS = [f"{name}-v5" for name in SEGMENT_LENGTH]  # rl-teacher's table: t
 
 
 def reward_model_accuracy(
-    env_id, db_path, num_labels=300, fit_input_scale=True, seed=0, epochs=Args.pretrain_epochs, l2_range=L2_RANGE
+    env_id, num_labels=300, fit_input_scale=True, seed=0, epochs=Args.pretrain_epochs, l2_range=L2_RANGE, paid=None
 ):
     """The script's pre-training on oracle labels of random-policy segments, as a default run does before RL: the
-    default env (standard episodes, absorbing state after a termination), the oracle's reward, the pretrain epochs.
-    Returns the ensemble's accuracy on 2,000 fresh pairs that the oracle does not call equal, and its held-out
-    validation accuracy after each epoch. NOTEBOOK.md compares: `fit_input_scale=False`, `l2_range=(0.1, 1000)`."""
+    default env (standard episodes, absorbing state after a termination), the oracle's reward, the pretrain epochs;
+    `paid(reward, info)`, if given, replaces the oracle's reward of a step. Returns the ensemble's accuracy on 2,000
+    fresh pairs that the oracle does not call equal, its held-out validation accuracy after each epoch, and the
+    correlation of its reward with the paid one over the pool's steps. NOTEBOOK.md compares: `fit_input_scale=False`,
+    `l2_range=(0.1, 1000)`."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     env = make_env(env_id, 0, False, "", fixed_horizon=False, oracle_reward=True)()
@@ -180,7 +182,8 @@ def reward_model_accuracy(
             # the initial policy's actions, N(0, 1), as the env executes them
             action = np.clip(rng.normal(size=act_dim), env.unwrapped.action_space.low, env.unwrapped.action_space.high)
             rollout["obs"].append(obs), rollout["actions"].append(action)
-            obs, reward, terminated, truncated, _ = env.step(action)
+            obs, reward, terminated, truncated, info = env.step(action)
+            reward = reward if paid is None else paid(reward, info)
             rollout["rewards"].append(reward), rollout["ends"].append(terminated or truncated)
             rollout["terminations"].append(terminated)
             if terminated or truncated:
@@ -219,23 +222,31 @@ def reward_model_accuracy(
         predicted = ensemble.segment_returns(seg_obs, seg_actions).mean(0)
     decided = mu != 0.5
     accuracy = ((predicted[:, 0] > predicted[:, 1]).float() == mu)[decided].float().mean().item()
-    return accuracy, val_accuracies
-
-
-# Reacher's and Ant's oracle pays their control cost (a random arm's is most of its reward), a second function to
-# learn, of the actions: 300 labels reach 0.67-0.70 and 0.83-0.86 there; their paper budgets 1400 and 700 (NOTEBOOK).
-TEST_LABELS = {"Reacher-v5": 1400, "Ant-v5": 700}
+    with torch.no_grad():
+        step_rewards = ensemble.member_rewards(*pool.steps()).mean(0)
+    pool_rewards = torch.cat([rollout.rewards.flatten() for rollout in pool.rollouts])
+    correlation = torch.corrcoef(torch.stack([step_rewards, pool_rewards]))[0, 1].item()
+    return accuracy, val_accuracies, correlation
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("env_id", PAPER_TASKS)
 def test_reward_model_learns_from_oracle_labels_on_every_task(tmp_path, env_id):
-    """300 oracle labels on random-policy segments (Reacher 1400, Ant 700): the ensemble ranks 85% of fresh pairs as
-    the oracle does, on every task of the paper's Fig. 1. Without the input standardisation Reacher fails (NOTEBOOK)."""
-    num_labels = TEST_LABELS.get(env_id, 300)
-    accuracy, val_accuracies = reward_model_accuracy(env_id, tmp_path / "preferences.sqlite", num_labels)
+    """300 oracle labels on random-policy segments: the ensemble ranks 85% of fresh pairs as the oracle does, on every
+    task of the paper's Fig. 1. Without the input standardisation Reacher fails, and without the squared actions
+    Reacher and Ant, whose oracle pays a control cost (0.67-0.70 and 0.83-0.86; NOTEBOOK)."""
+    accuracy, val_accuracies, _ = reward_model_accuracy(env_id)
     assert accuracy >= 0.85, accuracy
     assert np.mean(val_accuracies[-10:]) > np.mean(val_accuracies[:3])  # the held-out accuracy it logs improves too
+
+
+@pytest.mark.slow
+def test_reward_model_learns_a_control_cost_from_its_squared_actions():
+    """Ant's reward charges 0.5 Σa² for effort, an even function of the actions. Labelled by that cost alone, 300
+    labels teach r̂ it (per-step correlation 0.74); from (o, a) without the squares, r̂ stays near 0 (0.05 with 700
+    labels, 0.2 with 2,800; NOTEBOOK, Ant), and PPO on r̂ saturates its actions."""
+    *_, correlation = reward_model_accuracy("Ant-v5", 300, paid=lambda reward, info: info["reward_ctrl"])
+    assert correlation >= 0.6, correlation
 
 
 def test_final_reward_diagnostics_affine_fit_by_hand():

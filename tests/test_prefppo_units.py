@@ -377,23 +377,22 @@ def test_default_segment_length_follows_the_table():
 
 
 def test_reward_model_inputs_are_standardised_once_by_the_pool_ignoring_the_absorbing_state():
-    """fit_input_scale: each input dimension at mean 0 and std 1 over the steps it was given, NaN (absorbing) steps
-    left out, a constant dimension kept as it is; the scale is then part of the model, saved and restored with it."""
+    """fit_input_scale: each input dimension (obs, actions, squared actions) at mean 0 and std 1 over the steps it was
+    given, NaN (absorbing) steps left out, a constant dimension kept as it is; the scale is then part of the model,
+    saved and restored with it."""
     torch.manual_seed(0)
     obs = torch.randn(500, 3) * torch.tensor([9.0, 0.1, 0.0]) + torch.tensor([1.0, -2.0, 5.0])  # dim 2 constant
     actions = torch.rand(500, 1) * 2 - 1
     with_absorbing = torch.cat([obs, torch.full((20, 3), math.nan)])
     ensemble = RewardEnsemble(3, 1, ensemble_size=2, dropout=0.0)
     ensemble.fit_input_scale(with_absorbing, torch.cat([actions, torch.full((20, 1), math.nan)]))
-    standardised = (torch.cat([obs, actions], -1) - ensemble.input_mean) / ensemble.input_std
-    assert standardised.mean(0).tolist() == pytest.approx([0.0] * 4, abs=1e-5)
-    assert standardised[:, [0, 1, 3]].std(0).tolist() == pytest.approx([1.0] * 3, rel=1e-5)
+    inputs = torch.cat([obs, actions, actions.square()], -1)  # (o, a, a²)
+    standardised = (inputs - ensemble.input_mean) / ensemble.input_std
+    assert standardised.mean(0).tolist() == pytest.approx([0.0] * 5, abs=1e-5)
+    assert standardised[:, [0, 1, 3, 4]].std(0).tolist() == pytest.approx([1.0] * 4, rel=1e-5)
     assert ensemble.input_std[2] == 1.0 and ensemble.input_mean[2] == 5.0  # constant: shifted, not blown up
-    # the model sees the standardised inputs: the same as an unscaled copy fed them by hand
-    plain = RewardEnsemble(3, 1, ensemble_size=2, dropout=0.0)
-    plain.load_state_dict({k: v for k, v in ensemble.state_dict().items() if not k.startswith("input_")}, strict=False)
-    x = standardised[:, :3], standardised[:, 3:]
-    assert torch.allclose(ensemble.member_rewards(obs, actions), plain.member_rewards(*x), atol=1e-5)
+    # the model's network sees the standardised inputs
+    assert torch.allclose(ensemble.member_rewards(obs, actions), ensemble.net(standardised).squeeze(-1), atol=1e-5)
     restored = RewardEnsemble(3, 1, ensemble_size=2, dropout=0.0)
     restored.load_state_dict(ensemble.state_dict())  # a checkpoint, for --resume
     assert torch.equal(restored.input_mean, ensemble.input_mean) and torch.equal(restored.input_std, ensemble.input_std)
