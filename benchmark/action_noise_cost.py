@@ -15,7 +15,7 @@ import torch
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from final_reward import saved_obs_rms  # noqa: E402
+from final_reward import saved_obs_rms, saved_reward_ensemble  # noqa: E402
 
 import prefppo_continuous as prefppo  # noqa: E402
 
@@ -46,11 +46,7 @@ def load_model(path: str):
     obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
     agent = prefppo.Agent(envs)
     agent.load_state_dict(model["agent"])
-    reward_ensemble = None
-    if "reward_ensemble" in model:
-        reward_ensemble = prefppo.RewardEnsemble(obs_dim, act_dim, run_args.ensemble_size, run_args.reward_dropout)
-        reward_ensemble.load_state_dict(model["reward_ensemble"])
-        reward_ensemble.eval()
+    reward_ensemble = saved_reward_ensemble(model, obs_dim, act_dim) if "reward_ensemble" in model else None
     return run_args, agent, reward_ensemble, saved_obs_rms(model["obs_rms"])
 
 

@@ -35,6 +35,20 @@ def saved_obs_rms(obs_rms) -> RunningMeanStd:
     return statistics
 
 
+def saved_reward_ensemble(model: dict, obs_dim: int, act_dim: int) -> prefppo.RewardEnsemble:
+    """The reward ensemble of a checkpoint or --save-model file, in eval mode, its last normalisation included. One
+    saved before the reward model saw the squared actions (commit e53840f) does not fit it: a one-line error."""
+    reward_ensemble = prefppo.RewardEnsemble(obs_dim, act_dim, model["args"]["ensemble_size"], 0.0)
+    try:
+        reward_ensemble.load_state_dict(model["reward_ensemble"])
+    except RuntimeError:
+        sys.exit(
+            "this reward model saw (o, a), before commit e53840f gave it a² too: read it with the scripts of that "
+            "commit's parent (git worktree add /tmp/oa e53840f~1)"
+        )
+    return reward_ensemble.eval()
+
+
 def affine_fit(oracle: np.ndarray, r_hat: np.ndarray) -> tuple[float, float, float]:
     """Least squares r̂ ≈ slope · (oracle + offset): slope, offset (in the oracle's units) and the correlation."""
     slope = np.cov(oracle, r_hat, bias=True)[0, 1] / oracle.var()
@@ -110,8 +124,7 @@ if __name__ == "__main__":
         if not options.steps or "reward_ensemble" not in checkpoint:
             continue
         obs_dim, act_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
-        reward_ensemble = prefppo.RewardEnsemble(obs_dim, act_dim, checkpoint["args"]["ensemble_size"], 0.0).eval()
-        reward_ensemble.load_state_dict(checkpoint["reward_ensemble"])  # its last normalisation included
+        reward_ensemble = saved_reward_ensemble(checkpoint, obs_dim, act_dim)
         torch.manual_seed(0)
         raw_obs, _ = envs.reset(seed=12345)
         steps = []

@@ -57,14 +57,13 @@ if __name__ == "__main__":
     frozen_reward = None
     sys.path.insert(0, str(SCRIPT.parent))  # the script's package of optional machinery, prefrl_utils
     if options.checkpoint:
-        from prefppo_continuous import RewardEnsemble
+        from final_reward import saved_reward_ensemble
 
         # built before the run seeds its generators: its throwaway initial weights leave the run's random stream as is
         checkpoint = torch.load(options.checkpoint, weights_only=False, map_location="cpu")
         probe = gym.make(checkpoint["args"]["env_id"])
         obs_dim, act_dim = probe.observation_space.shape[0], probe.action_space.shape[0]
-        frozen = RewardEnsemble(obs_dim, act_dim, checkpoint["args"]["ensemble_size"], 0.0).eval()
-        frozen.load_state_dict(checkpoint["reward_ensemble"])
+        frozen = saved_reward_ensemble(checkpoint, obs_dim, act_dim)
 
         def frozen_reward(obs, actions):
             if options.renormalize:  # centred and scaled on each rollout, as the live r̂ is on a task that never ends

@@ -249,6 +249,19 @@ def test_reward_model_learns_a_control_cost_from_its_squared_actions():
     assert correlation >= 0.6, correlation
 
 
+def test_a_reward_model_saved_before_the_squared_actions_is_a_one_line_error():
+    """The benchmark diagnostics read a saved reward ensemble; one of (o, a) inputs, as before commit e53840f, does
+    not fit today's (o, a, a²) and must say so in a line, and today's loads as it was saved."""
+    saved_reward_ensemble = load_benchmark("final_reward").saved_reward_ensemble
+    old = RewardEnsemble(obs_dim=4, act_dim=0, ensemble_size=3, dropout=0.0)  # 3 obs and 1 action, no square
+    with pytest.raises(SystemExit, match=r"saw \(o, a\), before commit e53840f"):
+        saved_reward_ensemble({"args": {"ensemble_size": 3}, "reward_ensemble": old.state_dict()}, 3, 1)
+    today = RewardEnsemble(obs_dim=3, act_dim=1, ensemble_size=3, dropout=0.0)
+    loaded = saved_reward_ensemble({"args": {"ensemble_size": 3}, "reward_ensemble": today.state_dict()}, 3, 1)
+    saved, restored = today.state_dict(), loaded.state_dict()
+    assert saved.keys() == restored.keys() and all(torch.equal(saved[k], restored[k]) for k in saved)
+
+
 def test_final_reward_diagnostics_affine_fit_by_hand():
     """benchmark/final_reward.py's r̂ ≈ slope · (oracle + offset) and correlation, on rewards of known relation."""
     affine_fit = load_benchmark("final_reward").affine_fit
