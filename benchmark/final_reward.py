@@ -38,14 +38,13 @@ def saved_obs_rms(obs_rms) -> RunningMeanStd:
 def saved_reward_ensemble(model: dict, obs_dim: int, act_dim: int) -> prefppo.RewardEnsemble:
     """The reward ensemble of a checkpoint or --save-model file, in eval mode, its last normalisation included. One
     saved before the reward model saw the squared actions (commit e53840f) does not fit it: a one-line error."""
-    reward_ensemble = prefppo.RewardEnsemble(obs_dim, act_dim, model["args"]["ensemble_size"], 0.0)
-    try:
-        reward_ensemble.load_state_dict(model["reward_ensemble"])
-    except RuntimeError:
+    if len(model["reward_ensemble"]["input_mean"]) == obs_dim + act_dim:  # (o, a), not (o, a, a²)
         sys.exit(
             "this reward model saw (o, a), before commit e53840f gave it a² too: read it with the scripts of that "
             "commit's parent (git worktree add /tmp/oa e53840f~1)"
         )
+    reward_ensemble = prefppo.RewardEnsemble(obs_dim, act_dim, model["args"]["ensemble_size"], 0.0)
+    reward_ensemble.load_state_dict(model["reward_ensemble"])
     return reward_ensemble.eval()
 
 

@@ -351,7 +351,7 @@ def test_an_answer_committed_while_the_script_counts_asks_no_query_beyond_the_sc
             with urllib.request.urlopen(request, timeout=30) as reply:
                 assert json.loads(reply.read()) == {"saved": True, "id": query_id}
 
-    def store_rows():
+    def store_rows():  # not len(store), which the test patches
         with sqlite3.connect(store.path) as con:
             return con.execute("SELECT COUNT(*) FROM labels").fetchone()[0]
 
