@@ -942,10 +942,10 @@ if __name__ == "__main__":
             pool.add(obs, actions, true_rewards, episode_ends, member_rewards)
             if len(pool.valid_starts()) > 0:  # a resumed run's pool starts empty: it asks once it holds a segment
                 # ask the queries the schedule wants by this RL step (App. A.2) and add the answers to D (Sec. 2.2.1)
-                labels_before = D.num_added
+                counts_before = (D.num_added, num_asked)  # a skipping teacher asks without adding a label
                 wanted = schedule(FRAME_SKIP * rl_iteration * args.batch_size)
                 num_asked += ask_labels(wanted)
-                if D.num_added != labels_before:
+                if (D.num_added, num_asked) != counts_before:
                     log_labels()
                 # fit the ensemble to D (Sec. 2.2.3) and take up its newest version
                 update = fit_reward(pretraining=False)

@@ -487,7 +487,8 @@ def test_preference_run_logs_and_saves(run_script, tmp_path):
     db = Preferences(8, 25, 3, preference_store(str(run_dir / "preferences.sqlite"), 25, "breakout"))
     assert db.sync() == 10 and len(db) == 8
     assert db.frames.shape == (8, 2, 28, 84, 84) and db.frames.dtype == torch.uint8
-    assert torch.equal(db.mu, oracle_label(db.true_returns)) and set(db.mu.tolist()) <= {0.0, 0.5, 1.0}
+    first, second = db.true_returns.unbind(1)
+    assert torch.equal(db.mu, (first > second) + 0.5 * (first == second))  # the higher true return wins, ties 0.5
     with sqlite3.connect(run_dir / "preferences.sqlite") as con:
         rows = con.execute("SELECT teacher, length(actions), length(obs) FROM labels").fetchall()
     assert len(rows) == 10 and {(teacher, actions) for teacher, actions, _ in rows} == {("oracle", 2 * 25)}

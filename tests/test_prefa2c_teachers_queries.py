@@ -95,7 +95,7 @@ def test_ablations_teachers_and_diverse_queries_run(run_script, tmp_path):
     # often and its games end within 2,000 steps; the pool holds them all
     qbert = ["--env-id", "QbertNoFrameskip-v4", "--pool-size", "2000", "--num-labels", "10", "--initial-labels", "4"]
     run_script("prefa2c_atari.py", *TINY, *qbert, "--teacher", "skip", "--teacher-skip", "0.5", "--exp-name", "skip")
-    logged = scalars(next((tmp_path / "runs").glob("*skip*")))
+    logged = scalars(next((tmp_path / "runs").glob("*__skip__*")))  # "*skip*" also finds any "NoFrameskip" run
     assert logged["reward/queries"][-1] == 10 and 0 < logged["reward/labels"][-1] <= 7
 
 
