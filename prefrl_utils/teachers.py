@@ -6,6 +6,7 @@ import math
 import torch
 
 from prefrl_utils import fail
+from prefrl_utils.options import uses_bpref
 
 # the parameters of `bpref_label`: rationality beta (inf: deterministic), myopia gamma, mistake eps, and the skip and
 # equal thresholds as fractions of a typical segment return
@@ -44,15 +45,10 @@ def bpref_teacher(args, pool_rewards):
     return label
 
 
-def is_oracle(args) -> bool:
-    """Whether the teacher is the paper's oracle: the default, which needs none of this module."""
-    return args.teacher == "oracle" and teacher_params(args) == ORACLE
-
-
 def check_args(args):
     """A one-line error for what only the oracle can do (the parameters' ranges: checks.FLAG_RANGES, the presets'
     values are in them)."""
-    if args.reward_loss == "regression" and not is_oracle(args):
+    if args.reward_loss == "regression" and (args.teacher != "oracle" or uses_bpref(args)):
         fail("--reward-loss regression fits the true segment returns, which only the oracle teacher gives")
 
 
