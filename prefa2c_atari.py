@@ -533,6 +533,11 @@ class SegmentPool:
             self.next_depth = torch.where(self.episode_ends[pos], 0, (self.next_depth + 1).clamp_max(FRAME_STACK - 1))
             self.steps += 1
 
+    def step_rewards(self):
+        """Every step's score (n, E), without the oracle's end penalty: B-Pref's teachers scale their thresholds with
+        it, which rare game ends would outweigh."""
+        return self.true_rewards[: self.steps]
+
     def valid_starts(self, length=None):
         """Every (step, env) a segment of `length` steps (default: the segment length) can start at, (m, 2), step
         counted since the first add; maybe none, as in the first rollouts of a resumed run, whose pool starts empty."""
@@ -744,8 +749,7 @@ if __name__ == "__main__":
         if uses_bpref(args):
             from prefrl_utils.teachers import bpref_teacher
 
-            # B-Pref's thresholds scale with the pool's score, not the end penalty: rare game ends would outweigh it
-            label_queries = bpref_teacher(args, lambda pool: pool.true_rewards[: pool.steps])
+            label_queries = bpref_teacher(args)
         if human is not None:
             label_queries = human_teacher.page_teacher(human, clips=lambda queries: queries.obs)
         reward_credit = 0.0  # without --async-reward: pairs the reward model may train on, at reward_pairs_per_step

@@ -474,6 +474,10 @@ class SegmentPool:
         raw_obs = torch.cat([r.raw_obs.flatten(0, 1) for r in self.rollouts])
         return raw_obs, torch.cat([r.actions.flatten(0, 1) for r in self.rollouts])
 
+    def step_rewards(self):
+        """Every step's true reward (n,), in the order of `steps`: B-Pref's teachers scale their thresholds with it."""
+        return torch.cat([r.rewards.flatten() for r in self.rollouts])
+
     def num_segments(self) -> int:
         return sum(len(r.length) for r in self.rollouts)
 
@@ -669,7 +673,7 @@ if __name__ == "__main__":
         if uses_bpref(args):
             from prefrl_utils.teachers import bpref_teacher
 
-            label_queries = bpref_teacher(args, lambda pool: torch.cat([r.rewards.flatten() for r in pool.rollouts]))
+            label_queries = bpref_teacher(args)
         if args.teacher == "human":
             from prefrl_utils import human_teacher
 

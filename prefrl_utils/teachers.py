@@ -34,12 +34,12 @@ def typical_return(step_rewards, segment_length: int) -> float:
     return step_rewards.mean().item() * segment_length
 
 
-def bpref_teacher(args, pool_rewards):
+def bpref_teacher(args):
     """The teacher of `--teacher` and the `--teacher-*` flags, called as the scripts' `oracle_teacher` is: on the
-    picked pairs' true per-step rewards and the pool, whose true rewards (`pool_rewards(pool)`) scale its thresholds."""
+    picked pairs' true per-step rewards and the pool, whose `step_rewards()` scale its thresholds."""
 
     def label(queries, pool):
-        typical = typical_return(pool_rewards(pool), pool.segment_length)
+        typical = typical_return(pool.step_rewards(), pool.segment_length)
         return bpref_label(queries.rewards, typical, **teacher_params(args))
 
     return label

@@ -224,8 +224,7 @@ def reward_model_accuracy(
     accuracy = ((predicted[:, 0] > predicted[:, 1]).float() == mu)[decided].float().mean().item()
     with torch.no_grad():
         step_rewards = ensemble.member_rewards(*pool.steps()).mean(0)
-    pool_rewards = torch.cat([rollout.rewards.flatten() for rollout in pool.rollouts])
-    correlation = torch.corrcoef(torch.stack([step_rewards, pool_rewards]))[0, 1].item()
+    correlation = torch.corrcoef(torch.stack([step_rewards, pool.step_rewards()]))[0, 1].item()
     return accuracy, val_accuracies, correlation
 
 
