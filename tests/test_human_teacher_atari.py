@@ -93,7 +93,8 @@ def kill_9(run: Run) -> None:
 def test_kill_9_while_labeling_then_resume_keeps_every_label_and_continues(tmp_path):
     # killed while RL waits for the initial labels: nothing is learnt yet, the resumed run collects its random
     # rollouts again and asks only the initial label still missing
-    run = Run(tmp_path, *TINY_HUMAN, "--checkpoint-interval", "0", script=SCRIPT)
+    # no assertion reads the reward model: one epoch of pre-training, not 30, in each of the runs that pre-train
+    run = Run(tmp_path, *TINY_HUMAN, "--checkpoint-interval", "0", "--pretrain-epochs", "1", script=SCRIPT)
     for answer in ["left", "right"]:
         assert run.answer(run.next_query(), answer)[0] == 200
     kill_9(run)
@@ -111,11 +112,12 @@ def test_kill_9_while_labeling_then_resume_keeps_every_label_and_continues(tmp_p
     # the resumed run's random-policy phase drew new random numbers: it did not ask an answered pair again
     assert not any(np.array_equal(frames_of(kept[2]), frames_of(row)) for row in kept[:2])
 
-    # resumed in RL, from the checkpoint of the last iteration (--checkpoint-interval 0), whose schedule wants the
-    # fifth label: it asks again once its segment pool, which starts empty, holds a segment
+    # resumed in RL, from the checkpoint of the last iteration (--checkpoint-interval 0): the one of the rollout that
+    # asked the fifth label or a later one, whose schedule wants it; the run asks again once its segment pool, which
+    # starts empty, holds a segment
     again = Run(tmp_path, "--resume", f"runs/{run_dir.name}", script=SCRIPT)
     resumed_at = int(re.search(r"at global_step=(\d+) with 4 labels", again.wait_for("resumed ")).group(1))
-    assert resumed_at >= 560  # 15 random rollouts and 41 in RL: the fifth label is due at RL step 420 (1,680 frames)
+    assert resumed_at >= 540  # 15 random rollouts, then the fifth label is due at RL rollout 40 (1,600 frames)
     assert again.answer(again.next_query(), "right")[0] == 200
     output = again.finish()
     assert "random-policy phase" not in output and "global_step=2500, SPS=" in output  # it ran to the end

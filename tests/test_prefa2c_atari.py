@@ -624,7 +624,7 @@ def test_the_reward_trainer_process_sends_new_versions_and_its_held_out_accuracy
 @pytest.mark.slow
 def test_a_dead_reward_trainer_ends_the_run_in_one_line_keeps_the_labels_and_resume_continues(run_script, tmp_path):
     # the checkpoint written when RL starts is the one resumed from; one every iteration would triple the test's time
-    command = [sys.executable, str(REPO / "prefa2c_atari.py"), "--no-cuda", *PONG, "--total-timesteps", "8000"]
+    command = [sys.executable, str(REPO / "prefa2c_atari.py"), "--no-cuda", *PONG, "--total-timesteps", "3000"]
     proc = subprocess.Popen(command, cwd=tmp_path, env=dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1"),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
     lines = []
@@ -646,7 +646,7 @@ def test_a_dead_reward_trainer_ends_the_run_in_one_line_keeps_the_labels_and_res
 
     resumed = run_script("prefa2c_atari.py", "--resume", f"runs/{run_dir.name}")
     assert "reward trainer: process" in resumed.stdout and "random-policy phase" not in resumed.stdout
-    assert "done: 8000 steps" in resumed.stdout and "150 labels of the budget's 150" in resumed.stdout
+    assert "done: 3000 steps" in resumed.stdout and "150 labels of the budget's 150" in resumed.stdout
 
 
 @pytest.mark.slow

@@ -77,16 +77,19 @@ def test_frame_pair_features_tell_where_the_segments_are():
 
 TINY = ["--env-id", "BreakoutNoFrameskip-v4", "--num-envs", "2", "--total-timesteps", "2000", "--log-interval", "40",
         "--label-buffer-size", "8", "--pretrain-epochs", "3", "--pool-size", "400", "--reward-batch-size", "4",
-        "--reward-norm-steps", "8", "--reward-pairs-per-step", "0.05"]  # fmt: skip
+        "--reward-norm-steps", "8", "--reward-pairs-per-step", "0.05", "--no-async-reward"]  # fmt: skip
+# the teachers and pickers run in the A2C process either way: fitted in it, no trainer process is started (10 s each)
+SHORT = ["--total-timesteps", "500"]
 
 
 def test_ablations_teachers_and_diverse_queries_run(run_script, tmp_path):
     """No online queries (every label before RL), the "target" regression, length-1 segments, diverse queries."""
-    run_script("prefa2c_atari.py", *TINY, "--num-labels", "6", "--initial-labels", "6", "--reward-loss", "regression",
-               "--segment-length", "1", "--query-selection", "diverse", "--exp-name", "ablations")  # fmt: skip
+    ablations = ["--reward-loss", "regression", "--segment-length", "1", "--query-selection", "diverse"]
+    run_script("prefa2c_atari.py", *TINY, *SHORT, "--num-labels", "6", "--initial-labels", "6", *ablations,
+               "--exp-name", "ablations")  # fmt: skip
     logged = scalars(next((tmp_path / "runs").glob("*ablations*")))
     assert logged["reward/labels"] == [6.0] and logged["reward/queries"] == [6.0]  # one round, before RL
-    run_script("prefa2c_atari.py", *TINY, "--num-labels", "10", "--initial-labels", "4", "--teacher", "mistake",
+    run_script("prefa2c_atari.py", *TINY, *SHORT, "--num-labels", "10", "--initial-labels", "4", "--teacher", "mistake",
                "--exp-name", "mistake")  # fmt: skip
     logged = scalars(next((tmp_path / "runs").glob("*mistake*")))
     assert logged["reward/queries"][-1] == 10 and logged["reward/labels"][-1] == 10  # a mistaken label is a label
