@@ -57,9 +57,13 @@ def test_slurm_grid_gives_the_local_grids_rows_and_resubmits_a_failed_task_alone
     local = runner(*grid(), "--jobs", "1", "--csv", str(tmp_path / "local.csv"), "--work", str(tmp_path / "local"))
     assert local.returncode == 0, local.stderr[-3000:]
     on_slurm = ["--csv", str(tmp_path / "slurm.csv"), "--work", str(tmp_path / "slurm")]
-    # a run already in the CSV is not submitted
-    first = runner(*grid(configs=["env"], seeds=["1"]), *on_slurm, "--jobs", "1")
-    assert first.returncode == 0, first.stderr[-3000:]
+    # a run already in the CSV is not submitted: the local grid's row of one run, copied
+    with open(tmp_path / "local.csv") as f:
+        local_csv = list(csv.DictReader(f))
+    with open(tmp_path / "slurm.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(local_csv[0]))
+        writer.writeheader()
+        writer.writerows(r for r in local_csv if (r["config"], r["seed"]) == ("env", "1"))
     with one_node_cluster(tmp_path / "cluster") as env:
         submitted = runner(*grid(), *on_slurm, "--slurm", "--partition", "debug", "--time", "00:10:00", env=env)
         assert submitted.returncode == 0, submitted.stderr[-3000:]
