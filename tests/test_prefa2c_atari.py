@@ -708,7 +708,8 @@ def test_resume_keeps_each_members_held_out_pairs(run_script, tmp_path):
 def test_synchronous_reward_fitting_repeats_bit_for_bit(run_script, tmp_path):
     flags = [*TINY, "--num-labels", "10", "--initial-labels", "4", "--label-buffer-size", "8", "--pretrain-epochs",
              "3", "--pool-size", "400", "--reward-batch-size", "4", "--reward-norm-steps", "8",
-             "--reward-pairs-per-step", "0.05", "--reward-publish-every", "1", "--no-async-reward"]  # fmt: skip
+             "--reward-pairs-per-step", "0.05", "--reward-publish-every", "1", "--no-async-reward",
+             "--total-timesteps", "1000"]  # fmt: skip
     for name in ["first", "second"]:
         run_script("prefa2c_atari.py", *flags, "--exp-name", name)
     first, second = (scalars(next((tmp_path / "runs").glob(f"*{name}*"))) for name in ["first", "second"])
