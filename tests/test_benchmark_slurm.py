@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import load_benchmark
 from slurm_cluster import missing, one_node_cluster
 
 REPO = Path(__file__).resolve().parents[1]
@@ -57,13 +58,10 @@ def test_slurm_grid_gives_the_local_grids_rows_and_resubmits_a_failed_task_alone
     local = runner(*grid(), "--jobs", "1", "--csv", str(tmp_path / "local.csv"), "--work", str(tmp_path / "local"))
     assert local.returncode == 0, local.stderr[-3000:]
     on_slurm = ["--csv", str(tmp_path / "slurm.csv"), "--work", str(tmp_path / "slurm")]
-    # a run already in the CSV is not submitted: the local grid's row of one run, copied
-    with open(tmp_path / "local.csv") as f:
-        local_csv = list(csv.DictReader(f))
-    with open(tmp_path / "slurm.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(local_csv[0]))
-        writer.writeheader()
-        writer.writerows(r for r in local_csv if (r["config"], r["seed"]) == ("env", "1"))
+    # a run already in the CSV is not submitted: the local grid's row of one run, copied by the runner's own writer
+    bench = load_benchmark("run")
+    kept = [r for r in bench.read_rows(tmp_path / "local.csv") if (r["config"], r["seed"]) == ("env", "1")]
+    assert bench.append_new_rows(tmp_path / "slurm.csv", kept) == 1
     with one_node_cluster(tmp_path / "cluster") as env:
         submitted = runner(*grid(), *on_slurm, "--slurm", "--partition", "debug", "--time", "00:10:00", env=env)
         assert submitted.returncode == 0, submitted.stderr[-3000:]

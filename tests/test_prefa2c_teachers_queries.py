@@ -75,10 +75,10 @@ def test_frame_pair_features_tell_where_the_segments_are():
     assert torch.cdist(features, features)[0].tolist() == pytest.approx([0.0, 0.0, 4.0])
 
 
+# the teachers and pickers run in the A2C process either way: fitted in it, no trainer process is started (10 s each)
 TINY = ["--env-id", "BreakoutNoFrameskip-v4", "--num-envs", "2", "--total-timesteps", "2000", "--log-interval", "40",
         "--label-buffer-size", "8", "--pretrain-epochs", "3", "--pool-size", "400", "--reward-batch-size", "4",
         "--reward-norm-steps", "8", "--reward-pairs-per-step", "0.05", "--no-async-reward"]  # fmt: skip
-# the teachers and pickers run in the A2C process either way: fitted in it, no trainer process is started (10 s each)
 SHORT = ["--total-timesteps", "500"]
 
 
