@@ -4,7 +4,7 @@ plot of true return vs steps per configuration (mean and min-max over seeds) and
 to PPO on the true reward, with a bootstrap interval over seeds.
 
     python benchmark/run.py --envs Hopper-v5 HalfCheetah-v5 --configs env pref1400 pref700 --seeds 1 2 3 --jobs 2
-    python benchmark/run.py --plot-only            # redraw the plots from the CSV and the runs' TensorBoard logs
+    python benchmark/run.py --plot-only            # redraw the plots from the CSV and its -curves.csv
 
 A run already in the CSV is not run again, so the same command resumes an interrupted grid.
 """
@@ -75,6 +75,10 @@ FIELDS = ["env_id", "config", "seed", "total_timesteps", "final_return_last10", 
           "training_return_last10", "sps", "wall_time_s", "labels_used", "reward_val_accuracy",
           "true_reward_correlation", "command", "versions", "final_return_50ep", "final_return_50ep_se",
           "action_std"]  # fmt: skip
+# The curves a MuJoCo run keeps beside its row (the `-curves.csv` next to the CSV), one value per 1% of the run.
+CURVE_TAGS = ["charts/episodic_return", "charts/training_return"]
+CURVE_POINTS = 101
+CURVE_FIELDS = ["env_id", "config", "seed", "total_timesteps", *CURVE_TAGS]
 # What benchmark/final_reward.py prints of the final stochastic policy's whole standard-env episodes.
 FINAL_EPISODES = 50
 FINAL_LINE = re.compile(r"episodes of the stochastic policy \(action std (\S+)\): true return (\S+) ± (\S+),")
@@ -254,11 +258,11 @@ def read_rows(path: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-def append_row(path: Path, row: dict):
-    new, header = not path.exists(), FIELDS
+def append_row(path: Path, row: dict, fields: list[str] = FIELDS):
+    new, header = not path.exists(), fields
     if not new:
         with open(path) as f:
-            header = next(csv.reader(f), None) or FIELDS  # a CSV from before a column was added keeps its columns
+            header = next(csv.reader(f), None) or fields  # a CSV from before a column was added keeps its columns
     with open(path, "a", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=header, extrasaction="ignore")
         if new:
@@ -266,7 +270,7 @@ def append_row(path: Path, row: dict):
         writer.writerow({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in row.items()})
 
 
-def append_new_rows(path: Path, rows: list[dict]) -> int:
+def append_new_rows(path: Path, rows: list[dict], fields: list[str] = FIELDS) -> int:
     """Appends the rows whose `run_key` the CSV lacks, holding a lock on it: two collectors that run at once
     write each row once. Returns how many were written."""
     with open(path.with_name(path.name + ".lock"), "w") as lock:
@@ -274,7 +278,7 @@ def append_new_rows(path: Path, rows: list[dict]) -> int:
         have = {run_key(r) for r in read_rows(path)}
         new = [r for r in rows if run_key(r) not in have]
         for row in new:
-            append_row(path, row)
+            append_row(path, row, fields)
         return len(new)
 
 
@@ -400,20 +404,41 @@ def smoothed(steps, values, at, width):
     return values[window].mean() if window.any() else np.nan
 
 
+def curves_path(csv_path: Path) -> Path:
+    return csv_path.with_name(f"{csv_path.stem}-curves.csv")
+
+
+def record_curves(args: Args, rows: list[dict]) -> int:
+    """Keeps each MuJoCo row's curves (CURVE_TAGS, smoothed over 5% of the run, CURVE_POINTS points) next to the CSV,
+    from its run's TensorBoard logs: the CSV is committed, the work folders are not, and a new checkout has none.
+    Returns how many runs were added."""
+    curves = []
+    for r in rows:
+        folder = args.work / f"{r['env_id']}__{r['config']}__{r['seed']}"
+        if is_atari(r["env_id"]) or not (folder / "runs").is_dir():  # Atari's curves: atari_curves.py
+            continue
+        logged = scalars(events_dir(folder))
+        grid = np.linspace(0, int(r["total_timesteps"]), CURVE_POINTS)
+        curve = {key: r[key] for key in ("env_id", "config", "seed", "total_timesteps")}
+        for tag in CURVE_TAGS:
+            steps, values = np.array(logged.get(tag, logged["charts/episodic_return"])).T  # older runs: one tag
+            curve[tag] = " ".join(f"{smoothed(steps, values, g, 0.05 * grid[-1]):.4g}" for g in grid)
+        curves.append(curve)
+    return append_new_rows(curves_path(args.csv), curves, CURVE_FIELDS) if curves else 0
+
+
 def seed_curves(args: Args, rows: list[dict], env_id: str, config: str, tag: str):
-    """Each seed's return against steps, smoothed over 5% of the run, on a common grid: (grid, curves (seeds, 101))."""
+    """Each seed's curve of `tag` from the CSV's curves file, on a common grid: (grid, curves (seeds, CURVE_POINTS))."""
+    recorded = {run_key(c): c for c in read_rows(curves_path(args.csv))}
     curves, grid = [], None
     for r in rows:
         if r["env_id"] != env_id or r["config"] != config:
             continue
-        folder = args.work / f"{env_id}__{config}__{r['seed']}"
-        if not (folder / "runs").is_dir():  # the CSV is committed, the work folders are not
-            print(f"not plotted: {folder} has no TensorBoard logs")
+        if run_key(r) not in recorded:
+            print(f"not plotted: {env_id} {config} seed {r['seed']}, whose curves were not kept (the row is older)")
             continue
-        logged = scalars(events_dir(folder))
-        steps, values = np.array(logged.get(tag, logged["charts/episodic_return"])).T
-        grid = np.linspace(0, int(r["total_timesteps"]), 101)
-        curves.append([smoothed(steps, values, g, 0.05 * grid[-1]) for g in grid])
+        grid = np.linspace(0, int(r["total_timesteps"]), CURVE_POINTS)
+        curves.append([float(v) for v in recorded[run_key(r)][tag].split()])
     return grid, np.array(curves)
 
 
@@ -607,6 +632,7 @@ if __name__ == "__main__":
             for future in as_completed(futures):
                 if row := future.result():
                     append_new_rows(args.csv, [row])
+    record_curves(args, read_rows(args.csv))
     plot(args)
     plot_fig1(args)
     table(args)

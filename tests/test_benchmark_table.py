@@ -4,6 +4,7 @@ hand computations; an Atari grid run continued from its checkpoint."""
 import csv
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -74,6 +75,30 @@ def test_rows_say_what_libraries_they_ran_on_and_old_csvs_keep_their_columns(tmp
     runner.append_row(old, row)
     (read,) = runner.read_rows(old)
     assert list(read) == old_fields and read["command"] == "python prefppo_continuous.py"
+
+
+def test_a_runs_curves_are_kept_beside_the_csv_and_plotted_without_its_work_folder(tmp_path):
+    from torch.utils.tensorboard import SummaryWriter
+
+    runner = load_benchmark("run")
+    args = runner.Args(csv=tmp_path / "fig1.csv", work=tmp_path / "work")
+    row = dict.fromkeys(runner.FIELDS, 0) | {"env_id": "Hopper-v5", "config": "env", "seed": 1, "total_timesteps": 1000}
+    runner.append_row(args.csv, row)
+    folder = args.work / "Hopper-v5__env__1"
+    writer = SummaryWriter(folder / "runs" / "Hopper-v5__run")
+    for step, value in [(960, 10.0), (980, 20.0), (1000, 60.0), (500, 7.0)]:  # episodes ending at those steps
+        writer.add_scalar("charts/episodic_return", value, step)
+        writer.add_scalar("charts/training_return", 2 * value, step)
+    writer.close()
+    assert runner.record_curves(args, runner.read_rows(args.csv)) == 1
+    assert runner.record_curves(args, runner.read_rows(args.csv)) == 0  # kept once
+    shutil.rmtree(args.work)  # a new checkout: the CSV and its curves, no work folder
+    grid, curves = runner.seed_curves(args, runner.read_rows(args.csv), "Hopper-v5", "env", "charts/episodic_return")
+    assert curves.shape == (1, 101) and grid[-1] == 1000
+    # smoothed over 5% of the run: the episodes that ended in (950, 1000] at the last point, (490, 500] at the 50th
+    assert curves[0, -1] == 30.0 and curves[0, 50] == 7.0 and np.isnan(curves[0, 10])
+    _, training = runner.seed_curves(args, runner.read_rows(args.csv), "Hopper-v5", "env", "charts/training_return")
+    assert training[0, -1] == 60.0
 
 
 def test_final_reward_fit_reads_the_reward_of_living_in_the_oracles_units():
