@@ -16,6 +16,7 @@ import importlib.metadata
 import json
 import math
 import os
+import platform
 import re
 import shlex
 import shutil
@@ -83,8 +84,12 @@ CURVE_FIELDS = ["env_id", "config", "seed", "total_timesteps", *CURVE_TAGS]
 FINAL_EPISODES = 50
 FINAL_LINE = re.compile(r"episodes of the stochastic policy \(action std (\S+)\): true return (\S+) ± (\S+),")
 # A seeded CPU run repeats exactly only with the same libraries: Hopper PPO seed 1 gave 3400 on an earlier session's
-# install and 3325 on a later one (NOTEBOOK.md), so each row says what it ran on.
+# install and 3325 on a later one (NOTEBOOK.md); and on the same processor: the libraries' kernels follow its vector
+# units (an AVX-512 Xeon and an AVX2 EPYC ran the same install differently). So each row says what it ran on.
+CPUINFO = Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []  # Linux
+CPU = next((line.split(":", 1)[1].strip() for line in CPUINFO if line.startswith("model name")), platform.processor())
 VERSIONS = ", ".join(f"{name} {importlib.metadata.version(name)}" for name in ("torch", "gymnasium", "mujoco", "numpy"))
+VERSIONS += f", cpu {CPU or 'unknown'}"
 
 
 @dataclass

@@ -68,7 +68,7 @@ def test_rows_say_what_libraries_they_ran_on_and_old_csvs_keep_their_columns(tmp
     new = tmp_path / "new.csv"
     runner.append_row(new, row)
     (read,) = runner.read_rows(new)
-    assert read["versions"] == runner.VERSIONS and "mujoco " in read["versions"]
+    assert read["versions"] == runner.VERSIONS and "mujoco " in read["versions"] and ", cpu " in read["versions"]
     old = tmp_path / "old.csv"  # written before the versions column existed
     old_fields = [f for f in runner.FIELDS if f != "versions"]
     old.write_text(",".join(old_fields) + "\n")
