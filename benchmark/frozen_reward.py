@@ -3,7 +3,8 @@ reward itself, or in the rest of the run? Runs prefppo_continuous.py unchanged e
 PPO is paid the reward of a finished run's reward ensemble, loaded from its checkpoint and fixed, normalisation
 included (with `--renormalize`, centred and scaled on each rollout instead, as the live r̂ is on a task that never
 ends, such as Swimmer); or, with `--oracle`, the oracle's own per-step reward, the best any r̂ could do in this run
-(with `--renormalize`, standardised on each rollout: what the live r̂'s normalisation does to a perfect reward).
+(with `--renormalize`, standardised on each rollout: what the live r̂'s normalisation does to a perfect reward;
+with `--recenter`, only centred on each rollout).
 The teacher is still asked and the live ensemble still trained, so the run costs what a PrefPPO run costs; only what
 PPO is paid differs. With `--random-phase-only`, nothing of preference learning is left but the random-policy phase
 before RL: no teacher, no reward model, and PPO paid the env's own reward, as `--reward-source env` pays it.
@@ -43,6 +44,9 @@ if __name__ == "__main__":
         action="store_true",
         help="refit r̂'s normalisation (--checkpoint) or standardise the oracle's reward (--oracle) on every rollout",
     )
+    parser.add_argument(
+        "--recenter", action="store_true", help="with --oracle: centre its reward on every rollout, not scale it"
+    )
     options, args = parser.parse_known_args()  # the rest goes to prefppo_continuous.py
     if options.checkpoint and not options.checkpoint.is_file():
         parser.error(f"--checkpoint {options.checkpoint}: no such file; give a run's runs/<run>/checkpoint.pt")
@@ -57,6 +61,8 @@ if __name__ == "__main__":
     paid_line = "frozen_reward(raw_obs, executed_actions)" if options.checkpoint else "rewards.clone()"
     if options.oracle and options.renormalize:  # what the live r̂ gets on a task that never ends, of a perfect reward
         paid_line = "(rewards - rewards.mean()) / rewards.std()"
+    if options.oracle and options.recenter:  # the live r̂'s centring alone, its scale left to NormalizeReward's
+        paid_line = "rewards - rewards.mean()"
     source = source.replace(RELABEL, RELABEL + indent + f"r_hat = {paid_line}  # the diagnostic\n")
 
     frozen_reward = None
