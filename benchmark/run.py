@@ -4,7 +4,7 @@ plot of true return vs steps per configuration (mean and min-max over seeds) and
 to PPO on the true reward, with a bootstrap interval over seeds.
 
     python benchmark/run.py --envs Hopper-v5 HalfCheetah-v5 --configs env pref1400 pref700 --seeds 1 2 3 --jobs 2
-    python benchmark/run.py --plot-only            # redraw the plots from the CSV and its -curves.csv
+    python benchmark/run.py --plot-only            # redraw the plots from the CSV and its fig1-curves.csv
 
 A run already in the CSV is not run again, so the same command resumes an interrupted grid.
 """
@@ -76,7 +76,7 @@ FIELDS = ["env_id", "config", "seed", "total_timesteps", "final_return_last10", 
           "training_return_last10", "sps", "wall_time_s", "labels_used", "reward_val_accuracy",
           "true_reward_correlation", "command", "versions", "final_return_50ep", "final_return_50ep_se",
           "action_std"]  # fmt: skip
-# The curves a MuJoCo run keeps beside its row (the `-curves.csv` next to the CSV), one value per 1% of the run.
+# The curves a MuJoCo run keeps beside its row (fig1-curves.csv for fig1.csv), one value per 1% of the run.
 CURVE_TAGS = ["charts/episodic_return", "charts/training_return"]
 CURVE_POINTS = 101
 CURVE_FIELDS = ["env_id", "config", "seed", "total_timesteps", *CURVE_TAGS]
