@@ -181,6 +181,8 @@ def test_a_mujoco_grid_run_stopped_by_a_sessions_end_continues_from_its_checkpoi
     assert len(list((log.parent / "runs").iterdir())) == 1  # in the same run folder
     (row,) = load_benchmark("run").read_rows(tmp_path / "fig1.csv")
     assert int(row["total_timesteps"]) == 8192 and np.isfinite(float(row["final_return_50ep"]))
+    (curve,) = load_benchmark("run").read_rows(tmp_path / "fig1-curves.csv")  # kept beside the row, for the figures
+    assert len(curve["charts/episodic_return"].split()) == 101 and curve["seed"] == "1"
 
 
 @pytest.mark.slow
