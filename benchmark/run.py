@@ -417,10 +417,10 @@ def record_curves(args: Args, rows: list[dict]) -> int:
     """Keeps each MuJoCo row's curves (CURVE_TAGS, smoothed over 5% of the run, CURVE_POINTS points) next to the CSV,
     from its run's TensorBoard logs: the CSV is committed, the work folders are not, and a new checkout has none.
     Returns how many runs were added."""
-    curves = []
+    curves, kept = [], {run_key(c) for c in read_rows(curves_path(args.csv))}
     for r in rows:
         folder = args.work / f"{r['env_id']}__{r['config']}__{r['seed']}"
-        if is_atari(r["env_id"]) or not (folder / "runs").is_dir():  # Atari's curves: atari_curves.py
+        if run_key(r) in kept or is_atari(r["env_id"]) or not (folder / "runs").is_dir():  # Atari's: atari_curves.py
             continue
         logged = scalars(events_dir(folder))
         grid = np.linspace(0, int(r["total_timesteps"]), CURVE_POINTS)
