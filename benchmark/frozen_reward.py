@@ -50,6 +50,8 @@ if __name__ == "__main__":
     options, args = parser.parse_known_args()  # the rest goes to prefppo_continuous.py
     if options.checkpoint and not options.checkpoint.is_file():
         parser.error(f"--checkpoint {options.checkpoint}: no such file; give a run's runs/<run>/checkpoint.pt")
+    if options.recenter and not options.oracle or options.recenter and options.renormalize:
+        parser.error("--recenter goes with --oracle alone: give it without --renormalize, which also scales")
     source = SCRIPT.read_text()
     for name, line in {"RELABEL": RELABEL, "ASK": ASK, "ENVS": ENVS}.items():
         if source.count(line) != 1:
