@@ -81,6 +81,8 @@ class Args(OptionalArgs):  # the optional features' flags (--resume, --teacher-b
     """the maximum norm for the gradient clipping"""
     target_kl: float | None = None
     """the target KL divergence threshold"""
+    bootstrap_truncation: bool = False
+    """if toggled, a time limit is not an end: PPO bootstraps from the value of the state it cut off (not CleanRL's)"""
 
     # Preference learning arguments (Sec. 2.2 and App. A.1 of the paper)
     reward_source: Literal["pref", "env"] = "pref"
@@ -591,6 +593,19 @@ class Agent(nn.Module):
         return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.critic(x)
 
 
+@torch.no_grad()
+def truncation_values(agent, infos, terminated, truncated, obs_rms, device):
+    """Per env, V of the final state of an episode that a time limit cut off, and 0 for the others: the state was not
+    an end, so its value is still to come (Pardo et al. 2018, "Time Limits in Reinforcement Learning"; SB3's PPO)."""
+    values = torch.zeros(len(truncated), device=device)
+    cut_off = np.flatnonzero(truncated & ~terminated)
+    if len(cut_off):
+        final_obs = normalize_obs(np.stack(infos["final_obs"][cut_off]), obs_rms)
+        final_obs = torch.tensor(final_obs, dtype=torch.float32, device=device)
+        values[cut_off] = agent.get_value(final_obs).flatten()
+    return values
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
     if args.resume:
@@ -690,6 +705,7 @@ if __name__ == "__main__":
     values = torch.zeros((args.num_steps, args.num_envs)).to(device)
     terminations = torch.zeros((args.num_steps, args.num_envs)).to(device)
     episode_ends = torch.zeros((args.num_steps, args.num_envs)).to(device)
+    cut_off_values = torch.zeros((args.num_steps, args.num_envs)).to(device)  # V where a time limit cut an episode
     state_dim = envs.call("state_vector")[0].shape[0] if human is not None else 0
     sim_states = torch.zeros((args.num_steps, args.num_envs, state_dim))  # what a human's clips are drawn from
     discounted_return, learned_return = np.zeros(args.num_envs), np.zeros(args.num_envs)
@@ -758,6 +774,8 @@ if __name__ == "__main__":
             rewards[step] = torch.tensor(reward, device=device)
             terminations[step] = torch.tensor(terminated, dtype=torch.float32, device=device)
             episode_ends[step] = next_done
+            if args.bootstrap_truncation:
+                cut_off_values[step] = truncation_values(agent, infos, terminated, truncated, obs_rms, device)
             final_info = infos.get("final_info", {})
             for i in np.flatnonzero(final_info.get("_standard_return", [])):
                 if policy_learns:
@@ -872,7 +890,8 @@ if __name__ == "__main__":
             for i in np.flatnonzero(episode_ends[step].cpu().numpy()) if preferences else []:
                 writer.add_scalar("charts/learned_return", learned_return[i], global_step)
                 learned_return[i] = 0.0
-        scaled_rewards = torch.tensor(scaled_rewards, device=device)
+        # a time limit's step earns the discounted value of the state it cut off, as if the episode went on
+        scaled_rewards = torch.tensor(scaled_rewards, device=device) + args.gamma * cut_off_values
 
         # bootstrap value if not done
         with torch.no_grad():

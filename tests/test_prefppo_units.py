@@ -9,9 +9,11 @@ import numpy as np
 import pytest
 import torch
 from conftest import assert_l2_steps, assert_one_line_error, numeric_kind, outside
+from gymnasium.wrappers.utils import RunningMeanStd
 
 from prefppo_continuous import (
     L2_RANGE,
+    Agent,
     Args,
     OracleReward,
     Preferences,
@@ -21,10 +23,12 @@ from prefppo_continuous import (
     fill_in_runtime_args,
     labels_wanted,
     learned_rewards,
+    normalize_obs,
     oracle_label,
     pick_queries,
     preference_loss,
     train_reward_ensemble,
+    truncation_values,
 )
 from prefrl_utils.checks import FLAG_RANGES, check_ranges
 from prefrl_utils.fixed_horizon import FixedHorizon, make_unending
@@ -437,3 +441,31 @@ def test_the_oracle_pays_the_standard_reward_control_cost_included(env_id):
         control_costs.append(info["reward_ctrl"]), oracle_rewards.append(reward)
     if env_id == "Reacher-v5":
         assert sum(control_costs) < 0.5 * sum(oracle_rewards) < 0
+
+
+def test_a_time_limit_pays_the_value_of_the_state_it_cut_off_and_a_termination_pays_nothing():
+    torch.manual_seed(0)
+    same_step = dict(autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    reacher = gym.vector.SyncVectorEnv([lambda: gym.make("Reacher-v5")] * 2, **same_step)  # a 50-step time limit
+    obs_rms = RunningMeanStd(shape=reacher.single_observation_space.shape)
+    obs_rms.update(np.random.default_rng(0).normal(size=(100, *obs_rms.mean.shape)))  # not the identity
+    agent = Agent(reacher)
+    reacher.reset(seed=0)
+    for step in range(50):
+        _, _, terminated, truncated, infos = reacher.step(np.zeros((2, 2)))
+        values = truncation_values(agent, infos, terminated, truncated, obs_rms, "cpu")
+        if step < 49:
+            assert not truncated.any() and values.tolist() == [0.0, 0.0]
+    assert truncated.all() and not terminated.any()
+    final_obs = torch.tensor(normalize_obs(np.stack(infos["final_obs"]), obs_rms), dtype=torch.float32)
+    expected = agent.get_value(final_obs).flatten()
+    assert values.tolist() == pytest.approx(expected.tolist()) and (values != 0).all()
+
+    pendulum = gym.vector.SyncVectorEnv([lambda: gym.make("InvertedPendulum-v5")], **same_step)
+    pendulum.reset(seed=0)
+    for _ in range(200):  # pushed one way, the pole falls: a termination, whose state has no value to come
+        _, _, terminated, truncated, infos = pendulum.step(np.full((1, 1), 3.0))
+        if terminated.any():
+            break
+    assert terminated.all() and not truncated.any()
+    assert truncation_values(Agent(pendulum), infos, terminated, truncated, RunningMeanStd(shape=(4,)), "cpu") == 0
