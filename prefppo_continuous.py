@@ -22,7 +22,7 @@ from torch.utils.tensorboard import SummaryWriter
 from prefrl_utils.checkpoint import run_folder, save_checkpoint
 from prefrl_utils.checks import FLAG_RANGES, check_args, check_env, check_ranges
 from prefrl_utils.options import OptionalArgs, uses_bpref
-from prefrl_utils.preference_db import PreferenceDB
+from prefrl_utils.preference_db import mujoco_preference_store
 
 
 @dataclass
@@ -334,49 +334,26 @@ def adapt_l2(l2_coef, train_loss, val_loss, factor=1.1, bounds=(0.0, math.inf)):
 class Preferences:
     """The labelled pairs D (Sec. 2.2.1): segments, mu = P(first preferred), true returns (diagnostics), an anchor's
     known return (NaN if unknown), and per member a Poisson(1) bootstrap count; a count of 0 (chance 1/e) holds the
-    pair out for that member's validation (Sec. 2.2.3). With a `store` (prefrl_utils.preference_db) a label is on
-    disk before it counts, and `sync` loads what others wrote there: the human's page, an earlier run."""
+    pair out for that member's validation (Sec. 2.2.3). The run adds its labels through the preference database
+    (prefrl_utils.preference_db), on disk before they count."""
 
-    def __init__(self, segment_length, obs_dim, act_dim, ensemble_size, store=None):
+    def __init__(self, segment_length, obs_dim, act_dim, ensemble_size):
         self.obs = torch.zeros(0, 2, segment_length, obs_dim)
         self.actions = torch.zeros(0, 2, segment_length, act_dim)
         self.mu, self.true_returns, self.anchor_returns = torch.zeros(0), torch.zeros(0, 2), torch.zeros(0, 2)
         self.counts = torch.zeros(0, ensemble_size)
-        self.store = store
 
     def __len__(self):
         return len(self.mu)
 
-    def add(self, obs, actions, mu, true_returns, anchor_returns=None, teacher="oracle"):
-        labels = dict(obs=obs, actions=actions, mu=mu, true_returns=true_returns)
-        labels["anchor_returns"] = torch.full_like(true_returns, math.nan) if anchor_returns is None else anchor_returns
-        if self.store is None:
-            self.append(**labels)
-        else:  # on disk first, then in D
-            self.store.persist(teacher, **labels)
-            self.sync()
-
-    def sync(self) -> int:
-        """Loads the labels the store holds that D does not; returns how many."""
-        labels = None if self.store is None else self.store.new_rows()
-        if labels is not None:
-            self.append(**labels)
-        return 0 if labels is None else len(labels["mu"])
-
-    def append(self, obs, actions, mu, true_returns, anchor_returns):
+    def add(self, obs, actions, mu, true_returns, anchor_returns=None):
+        anchor_returns = torch.full_like(true_returns, math.nan) if anchor_returns is None else anchor_returns
         self.obs, self.actions = torch.cat([self.obs, obs]), torch.cat([self.actions, actions])
         self.true_returns = torch.cat([self.true_returns, true_returns])
         self.anchor_returns = torch.cat([self.anchor_returns, anchor_returns])
         self.mu = torch.cat([self.mu, mu])
         self.counts = torch.cat([self.counts, torch.poisson(torch.ones(len(mu), self.counts.shape[1]))])
         self.counts[-1, self.counts.sum(0) == 0] = 1  # every member needs at least one training pair
-
-
-def preference_store(path: str, segment_length: int, obs_dim: int, act_dim: int, copy_from=None) -> PreferenceDB:
-    """The database of D's rows on disk: both segments' raw obs and actions, their true and anchors' returns."""
-    blobs = dict(true_returns=(2,), obs=(2, segment_length, obs_dim), actions=(2, segment_length, act_dim))
-    shape = dict(segment_length=segment_length, obs_dim=obs_dim, act_dim=act_dim)
-    return PreferenceDB.open(path, shape, blobs | dict(anchor_returns=(2,)), copy_from)
 
 
 def train_reward_ensemble(
@@ -663,9 +640,10 @@ if __name__ == "__main__":
         fit_reward = functools.partial(train_reward_ensemble, reward_ensemble, reward_optimizer, **fitting)
         L, db_path = args.segment_length, f"{run_dir}/preferences.sqlite"
         # every label on disk before it counts: a killed run keeps them all; a resumed run has --preferences' already
-        store = preference_store(db_path, L, obs_dim, act_dim, copy_from=None if args.resume else args.preferences)
-        D = Preferences(L, obs_dim, act_dim, args.ensemble_size, store)
-        num_asked = D.sync()
+        copy_from = None if args.resume else args.preferences
+        store = mujoco_preference_store(db_path, L, obs_dim, act_dim, copy_from)
+        D = Preferences(L, obs_dim, act_dim, args.ensemble_size)
+        num_asked = store.sync(D)
         pool = SegmentPool(args.pool_rollouts, L)
         if dataset is not None:
             offline_pool, anchor_pool = offline.offline_pools(dataset, L, args.anchor_fraction, SegmentPool)
@@ -774,8 +752,8 @@ if __name__ == "__main__":
         """Asks the teacher the queries the schedule wants by now and adds the answers to D ("can't tell" is dropped,
         Sec. 2.2.1); returns how many were asked. A human gets a few at a time, and answers while RL goes on (Sec.
         2.1). With an anchor pool, each pair's second segment is an anchor, of known return."""
-        D.sync()  # the human's answers, which the page's thread committed since
-        num_new = wanted - num_asked if human is None else human_teacher.num_new(human, wanted, D.store)
+        store.sync(D)  # the human's answers, which the page's thread committed since
+        num_new = wanted - num_asked if human is None else human_teacher.num_new(human, wanted, store)
         if num_new <= 0:
             return 0
         # the pairs the ensemble disputes most, of --candidate-multiplier times as many drawn (Sec. 2.2.4)
@@ -790,10 +768,12 @@ if __name__ == "__main__":
         queries = Segments(*(column[picked] for column in candidates))
         mu, answered = label_queries(queries, from_pool)
         if answered.any():
-            true_returns = queries.rewards[answered].sum(-1)
-            told = None if anchors is None else offline.anchor_returns(true_returns)
-            labels = dict(obs=queries.obs[answered], actions=queries.actions[answered], mu=mu, anchor_returns=told)
-            D.add(**labels, true_returns=true_returns, teacher=args.teacher)
+            labels = dict(obs=queries.obs[answered], actions=queries.actions[answered], mu=mu)
+            labels["true_returns"] = queries.rewards[answered].sum(-1)
+            if anchors is not None:  # the second segment's return, which the reward model is told
+                labels["anchor_returns"] = offline.anchor_returns(labels["true_returns"])
+            store.persist(args.teacher, **labels)  # on disk first, then in D
+            store.sync(D)
         return num_new
 
     def log_reward_model():

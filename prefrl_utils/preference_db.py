@@ -1,8 +1,9 @@
 """The preference database on disk: every label is committed to an SQLite file before it counts, so that a run killed
 at any moment keeps its labels (`--resume`), another run can start from them (`--preferences`), and the human
 teacher's page can write answers from its own thread. The script keeps D in memory and loads the new rows with
-`new_rows` (MuJoCo's D, every row) or `unread_rows` and `decode` (Atari's, the newest rows one at a time); this module
-knows only rows of named arrays stored as blobs, whatever the script stores in them."""
+`sync` (MuJoCo's D, every row) or `unread_rows` and `decode` (Atari's, the newest rows one at a time); this module
+knows only rows of named arrays stored as blobs, whatever the script stores in them, but for MuJoCo's layout
+(`mujoco_preference_store`)."""
 
 import contextlib
 import sqlite3
@@ -115,14 +116,24 @@ class PreferenceDB:
         self.last_row = last
         return num_new, rows
 
-    def new_rows(self) -> dict[str, torch.Tensor] | None:
-        """The rows committed since the last call, as tensors: mu (n,) and each blob (n, *shape); None if none."""
+    def sync(self, D) -> int:
+        """Adds the rows committed since the last call, by any writer (this run, the human's page, an earlier run), to
+        prefppo_continuous.py's D as tensors, `D.add(mu=(n,), **each blob (n, *shape))`; returns how many."""
         _, rows = self.unread_rows()
         if not rows:
-            return None
+            return 0
         ids, mu, *blobs = zip(*rows, strict=True)
         loaded = {
             name: torch.from_numpy(np.stack([self.decode(name, blob, i) for i, blob in zip(ids, column, strict=True)]))
             for name, column in zip(self.blobs, blobs, strict=True)
         }
-        return {"mu": torch.tensor(mu, dtype=torch.float32), **loaded}
+        D.add(mu=torch.tensor(mu, dtype=torch.float32), **loaded)
+        return len(rows)
+
+
+def mujoco_preference_store(path: str, segment_length: int, obs_dim: int, act_dim: int, copy_from=None) -> PreferenceDB:
+    """prefppo_continuous.py's database of D's rows: both segments' raw obs and actions, their true and anchors'
+    returns."""
+    blobs = dict(true_returns=(2,), obs=(2, segment_length, obs_dim), actions=(2, segment_length, act_dim))
+    shape = dict(segment_length=segment_length, obs_dim=obs_dim, act_dim=act_dim)
+    return PreferenceDB.open(path, shape, blobs | dict(anchor_returns=(2,)), copy_from)

@@ -87,13 +87,14 @@ def stored_preferences(path, ensemble_size: int = 3):
     """A MuJoCo run's preference database, loaded into D as the script loads it."""
     import sqlite3
 
-    from prefppo_continuous import Preferences, preference_store
+    from prefppo_continuous import Preferences
+    from prefrl_utils.preference_db import mujoco_preference_store
 
     with sqlite3.connect(path) as con:
         shape = dict(con.execute("SELECT key, value FROM meta").fetchall())
-    store = preference_store(str(path), shape["segment_length"], shape["obs_dim"], shape["act_dim"])
-    db = Preferences(shape["segment_length"], shape["obs_dim"], shape["act_dim"], ensemble_size, store)
-    db.sync()
+    store = mujoco_preference_store(str(path), shape["segment_length"], shape["obs_dim"], shape["act_dim"])
+    db = Preferences(shape["segment_length"], shape["obs_dim"], shape["act_dim"], ensemble_size)
+    store.sync(db)
     return db
 
 

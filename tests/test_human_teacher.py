@@ -25,9 +25,9 @@ import torch
 from conftest import REPO, assert_one_line_error, stored_preferences
 
 import labeling
-from prefppo_continuous import RewardEnsemble, make_env, preference_store
+from prefppo_continuous import RewardEnsemble, make_env
 from prefrl_utils import human_teacher
-from prefrl_utils.preference_db import PreferenceDB
+from prefrl_utils.preference_db import PreferenceDB, mujoco_preference_store
 from prefrl_utils.render import SegmentRenderer
 
 # 16 labels: 4 before RL starts, from two random-policy rollouts of 128 steps (2 x 30 steps x 4 segments); then RL.
@@ -258,7 +258,7 @@ def test_bad_label_files_resume_and_port_give_one_line_errors(run_script, tmp_pa
         bad.write_bytes(b"these are not labels" * 100)
         args, message = ["--preferences", str(bad)], "is not a preference database"
     elif problem == "other env":
-        preference_store(str(bad), SEGMENT, OBS_DIM, ACT_DIM)  # HalfCheetah-v5's segments, for a Hopper-v5 run
+        mujoco_preference_store(str(bad), SEGMENT, OBS_DIM, ACT_DIM)  # HalfCheetah-v5's segments, for a Hopper-v5 run
         args, message = ["--preferences", str(bad)], "holds segments of"
     elif problem == "resume and preferences":
         args, message = ["--resume", "runs/x", "--preferences", str(bad)], "give one of them"
@@ -332,7 +332,7 @@ def test_an_answer_committed_while_the_script_counts_asks_no_query_beyond_the_sc
     # the page's thread commits answers while RL asks: whichever of the two counts (queries waiting, labels on disk) the
     # script reads first, an answer committed right after it must not free a slot on the page for a query the schedule
     # does not want yet (CI once saw the fifth query asked at RL step 110 instead of 420)
-    store = preference_store(str(tmp_path / "preferences.sqlite"), SEGMENT, OBS_DIM, ACT_DIM)
+    store = mujoco_preference_store(str(tmp_path / "preferences.sqlite"), SEGMENT, OBS_DIM, ACT_DIM)
     page_flags = dict(label_guide=None, label_host="127.0.0.1", label_port=0, num_labels=4)
     flags = SimpleNamespace(env_id="HalfCheetah-v5", **page_flags)
     black = np.zeros((4, 16, 16, 3), np.uint8)
