@@ -673,18 +673,19 @@ if __name__ == "__main__":
     discounted_return, learned_return = np.zeros(args.num_envs), np.zeros(args.num_envs)
     recorder = offline.Recorder(args.save_dataset) if args.save_dataset else None
 
-    def trained():
-        """What a checkpoint saves and --resume restores, besides the counters."""
-        nets = dict(agent=agent, optimizer=optimizer)
-        return nets | (dict(reward_ensemble=reward_ensemble, reward_optimizer=reward_optimizer) if preferences else {})
+    def run_state():
+        """What a checkpoint saves and --resume restores, besides the iteration (the labels are on disk already)."""
+        state = dict(agent=agent, optimizer=optimizer, global_step=global_step, num_asked=num_asked)
+        state.update(obs_rms=obs_rms, return_rms=return_rms, discounted=discounted_return)
+        if preferences:  # the bootstrap counts too: redrawn, a member would validate on pairs it trained on
+            state.update(reward_ensemble=reward_ensemble, reward_optimizer=reward_optimizer)
+            state.update(l2_coef=l2_coef, bootstrap_counts=D.counts)
+        return state
 
     # TRY NOT TO MODIFY: start the game
     global_step, start_iteration = 0, 0
     if args.resume:
-        restore(checkpoint, **trained(), **(dict(l2_coef=l2_coef) if preferences else {}))
-        if preferences:  # the same held-out pairs as before: redrawn, a member would validate on pairs it trained on
-            saved_counts = checkpoint.get("bootstrap_counts", D.counts[:0])  # none in a checkpoint of before 2026-12-18
-            D.counts[: len(saved_counts)] = saved_counts
+        restore(checkpoint, **run_state())  # the networks, optimizers and tensors, in place
         start_iteration, global_step = checkpoint["iteration"], checkpoint["global_step"]
         obs_rms, return_rms = checkpoint["obs_rms"], checkpoint["return_rms"]
         discounted_return, num_asked = checkpoint["discounted"], max(checkpoint.get("num_asked", 0), num_asked)
@@ -699,13 +700,6 @@ if __name__ == "__main__":
         labels_wanted, rl_total_steps=rl_total_steps, horizon=args.label_schedule_horizon, **budget
     )
     initial = wanted = schedule(0)  # the labels asked before RL; those the schedule wants by now
-
-    def save_progress(iteration: int):
-        """What --resume needs, as it is after `iteration` (the labels are on disk already)."""
-        progress = dict(args=vars(args), iteration=iteration, global_step=global_step, num_asked=num_asked)
-        progress.update(obs_rms=obs_rms, return_rms=return_rms, discounted=discounted_return, **trained())
-        reward_fit = dict(l2_coef=l2_coef, bootstrap_counts=D.counts) if preferences else {}
-        save_checkpoint(f"{run_dir}/checkpoint.pt", **progress, **reward_fit)
 
     def rollout(policy_learns: bool):
         """CleanRL's rollout; returns the actions the env executed. The random policy's states stay out of the
@@ -787,7 +781,7 @@ if __name__ == "__main__":
 
     # Random-policy phase (App. A.1): rollouts of the initial policy fill the pool the first labels are cut from
     for iteration in range(start_iteration + 1, args.num_random_iterations + 1):
-        save_progress(iteration - 1)
+        save_checkpoint(f"{run_dir}/checkpoint.pt", args=vars(args), iteration=iteration - 1, **run_state())
         executed_actions = rollout(policy_learns=False)
         pool.add(raw_obs, executed_actions, rewards, sim_states, episode_ends, terminations)
         sps = int((global_step - start_step) / (time.time() - start_time))
@@ -817,7 +811,7 @@ if __name__ == "__main__":
 
     # RL: PPO on r̂, while the teacher is asked and r̂ refitted (three asynchronous processes in the paper, Sec. 2.1)
     for iteration in range(max(start_iteration, args.num_random_iterations) + 1, args.num_iterations + 1):
-        save_progress(iteration - 1)
+        save_checkpoint(f"{run_dir}/checkpoint.pt", args=vars(args), iteration=iteration - 1, **run_state())
         rl_iteration = iteration - args.num_random_iterations
         # Annealing the rate if instructed to do so.
         if args.anneal_lr:

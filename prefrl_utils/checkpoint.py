@@ -52,12 +52,15 @@ def load_checkpoint(args, args_class, continuable=()) -> dict:
     return checkpoint
 
 
-def restore(checkpoint: dict, **trained):
-    """Loads the saved state into each network and optimizer, in place (a tensor is copied into)."""
-    for name, value in trained.items():
+def restore(checkpoint: dict, **state):
+    """Loads the saved state into each network and optimizer, and into each tensor's first rows, in place: a tensor of
+    one row per label was saved with fewer labels than the database holds now (or, before 2026-12-18, not at all).
+    Other values (counters, statistics) are the caller's to rebind."""
+    for name, value in state.items():
         if isinstance(value, torch.Tensor):
-            value.copy_(checkpoint[name])
-        else:
+            saved = checkpoint.get(name, value[:0])
+            value[: len(saved)] = saved
+        elif hasattr(value, "load_state_dict"):
             value.load_state_dict(checkpoint[name])
 
 
