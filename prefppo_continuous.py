@@ -357,14 +357,13 @@ class Preferences:
 
 
 def train_reward_ensemble(
-    ensemble, optimizer, D, l2_coef, num_updates, batch_size, label_noise, device, regression=False, l2_bounds=None
+    ensemble, optimizer, D, l2_coef, num_updates, batch_size, label_noise, device, l2_bounds=None, target_loss=None
 ):
     """Minibatches shared by all members. Each member weights a pair by its bootstrap count, so the pairs it holds
     out give its validation loss and accuracy; then L2 adapts (App. A). An anchor's known return stands in for its
-    predicted one. Returns the new L2 coefficients and, per member, train and val loss, val accuracy."""
+    predicted one; a `target_loss` fits the true returns instead (prefrl_utils.targets). Returns the new L2
+    coefficients and, per member, train and val loss, val accuracy."""
     l2_bounds = l2_bounds or (0.0, math.inf)
-    if regression:
-        from prefrl_utils.targets import regression_loss
     ensemble.train()
     names = ("loss", "weight", "val_loss", "val_weight", "val_correct", "val_decided")
     totals = {name: torch.zeros(len(l2_coef), device=device) for name in names}  # over the round, per member
@@ -374,10 +373,10 @@ def train_reward_ensemble(
         returns = ensemble.segment_returns(D.obs[idx].to(device), D.actions[idx].to(device))  # (K, B, 2)
         anchors = D.anchor_returns[idx].to(device)
         returns = torch.where(anchors.isnan(), returns, anchors)
-        if regression:
-            loss = regression_loss(returns, D.true_returns[idx].to(device))
-        else:
+        if target_loss is None:
             loss = preference_loss(returns, mu, label_noise)  # (K, B)
+        else:
+            loss = target_loss(returns, D.true_returns[idx].to(device))
         train_loss = (loss * counts).sum(1) / counts.sum(1).clamp_min(1)
         optimizer.zero_grad()
         (train_loss + l2_coef * ensemble.l2_penalty()).sum().backward()
@@ -635,8 +634,11 @@ if __name__ == "__main__":
         l2_coef = torch.full((args.ensemble_size,), args.reward_l2, device=device)
         train_loss = val_loss = val_accuracy = torch.full((args.ensemble_size,), math.nan)
         fitting = dict(batch_size=args.reward_batch_size, label_noise=args.label_noise, device=device)
-        l2_bounds = tuple(f * args.reward_l2 for f in L2_RANGE)
-        fitting.update(regression=args.reward_loss == "regression", l2_bounds=l2_bounds)
+        fitting["l2_bounds"] = tuple(f * args.reward_l2 for f in L2_RANGE)
+        if args.reward_loss == "regression":
+            from prefrl_utils.targets import regression_loss
+
+            fitting["target_loss"] = regression_loss
         fit_reward = functools.partial(train_reward_ensemble, reward_ensemble, reward_optimizer, **fitting)
         L, db_path = args.segment_length, f"{run_dir}/preferences.sqlite"
         # every label on disk before it counts: a killed run keeps them all; a resumed run has --preferences' already
@@ -645,8 +647,9 @@ if __name__ == "__main__":
         D = Preferences(L, obs_dim, act_dim, args.ensemble_size)
         num_asked = store.sync(D)
         pool = SegmentPool(args.pool_rollouts, L)
+        initial_pool, anchor_pool = pool, None  # where the initial labels are asked: the random policy's rollouts
         if dataset is not None:
-            offline_pool, anchor_pool = offline.offline_pools(dataset, L, args.anchor_fraction, SegmentPool)
+            initial_pool, anchor_pool = offline.offline_pools(dataset, L, args.anchor_fraction, SegmentPool)
         label_queries = oracle_teacher
         if uses_bpref(args):
             from prefrl_utils.teachers import bpref_teacher
@@ -793,9 +796,8 @@ if __name__ == "__main__":
     # Initial labels (App. A.1): a quarter of the budget on the random policy's segments (or a dataset's), and epochs
     # over them before RL starts; RL waits for a human's answers
     if preferences and start_iteration < max(args.num_random_iterations, 1):
-        initial_pool, anchors = (pool, None) if dataset is None else (offline_pool, anchor_pool)
         reward_ensemble.fit_input_scale(*initial_pool.steps())
-        num_asked += ask_labels(initial, initial_pool, anchors)
+        num_asked += ask_labels(initial, initial_pool, anchor_pool)
         if human is not None:
             num_asked += human_teacher.wait_for_labels(human, D, initial, lambda: ask_labels(initial, pool))
         epoch = math.ceil(len(D) / args.reward_batch_size)  # minibatches
@@ -950,9 +952,7 @@ if __name__ == "__main__":
     if args.eval_episodes > 0:
         from prefrl_utils.evals import evaluate_agent
 
-        eval_returns = evaluate_agent(agent, lambda raw_obs: normalize_obs(raw_obs, obs_rms), args, device)
-        for episode, episode_return in enumerate(eval_returns):
-            writer.add_scalar("eval/episodic_return", episode_return, episode)
+        eval_returns = evaluate_agent(agent, lambda raw_obs: normalize_obs(raw_obs, obs_rms), args, device, writer)
         summary += f"; final deterministic policy {np.mean(eval_returns):.1f} over {args.eval_episodes} episodes"
     if recorder is not None:
         recorder.save()

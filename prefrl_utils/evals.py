@@ -22,8 +22,9 @@ def evaluate(policy, env_id: str, episodes: int, seed: int) -> list[float]:
     return returns
 
 
-def evaluate_agent(agent, normalize, args, device) -> list[float]:
-    """The final deterministic policy (the action's mean) over `--eval-episodes` episodes, printed; their returns."""
+def evaluate_agent(agent, normalize, args, device, writer) -> list[float]:
+    """The final deterministic policy (the action's mean) over `--eval-episodes` episodes, printed and logged as
+    `eval/episodic_return`; their returns."""
 
     def policy(raw_obs):
         with torch.no_grad():
@@ -35,4 +36,6 @@ def evaluate_agent(agent, normalize, args, device) -> list[float]:
         f"eval: true return over {args.eval_episodes} episodes of the standard env, "
         f"mean={np.mean(eval_returns):.1f} std={np.std(eval_returns):.1f}"
     )
+    for episode, episode_return in enumerate(eval_returns):
+        writer.add_scalar("eval/episodic_return", episode_return, episode)
     return eval_returns

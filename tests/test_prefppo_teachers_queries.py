@@ -10,6 +10,7 @@ from conftest import assert_one_line_error, scalars, stored_preferences
 
 from prefppo_continuous import Args, Preferences, RewardEnsemble, oracle_label, pick_queries, train_reward_ensemble
 from prefrl_utils.diverse import k_center_greedy
+from prefrl_utils.targets import regression_loss
 from prefrl_utils.teachers import TEACHERS, bpref_label, teacher_params
 
 ORACLE = dict(beta=math.inf, gamma=1.0, eps=0.0, skip=0.0, equal=0.0)
@@ -200,7 +201,8 @@ def fit_constructed(loss, tmp_path):
     ensemble = RewardEnsemble(obs_dim=2, act_dim=1, ensemble_size=3, dropout=0.0)
     optimizer, l2_coef = torch.optim.Adam(ensemble.parameters(), lr=3e-3), torch.full((3,), 1e-3)
     for _ in range(100):
-        l2_coef, *_ = train_reward_ensemble(ensemble, optimizer, db, l2_coef, 7, 64, 0.1, "cpu", loss == "regression")
+        target = dict(target_loss=regression_loss) if loss == "regression" else {}
+        l2_coef, *_ = train_reward_ensemble(ensemble, optimizer, db, l2_coef, 7, 64, 0.1, "cpu", **target)
     obs, actions, returns = constructed_segments(500)
     with torch.no_grad():
         return ensemble.segment_returns(obs, actions).mean(0), returns
