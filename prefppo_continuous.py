@@ -150,8 +150,8 @@ def fill_in_runtime_args(args: Args) -> None:
 
 
 # Environment and the oracle's reward
-# The oracle judges by the standard env's reward, control costs included: a rater sees a limb thrash (NOTEBOOK,
-# Reacher). For the pendulums, rl-teacher's terms for what a rater sees of a balancing pole (its rl_teacher/envs.py).
+# The oracle judges by the standard env's reward, control costs included (a rater sees a limb thrash); for the
+# pendulums, rl-teacher's terms for what a rater sees of a balancing pole (its rl_teacher/envs.py).
 TEACHER_REWARD = {
     "InvertedPendulum": lambda sim: -(sim.data.qpos[1] ** 2),  # the pole's tilt, on steps the env pays 1 each
     "InvertedDoublePendulum": lambda sim: 10 * (sim.data.site_xpos[0, 2] - 1),  # the tip's height above the end's
@@ -248,9 +248,8 @@ class RewardEnsemble(nn.Module):
 
     @torch.no_grad()
     def fit_input_scale(self, obs, actions):
-        """Standardises each input dimension on the given steps, once: raw dimensions differ up to 100x in scale
-        (Reacher), while initialisation, Adam and L2 treat every weight alike. Fixed after, so that a stored segment
-        means the same for the whole run."""
+        """Standardises each input dimension on the given steps, once (raw scales differ up to 100x, while Adam and L2
+        treat every weight alike); fixed after, so that a stored segment means the same for the whole run."""
         steps = self.inputs(obs, actions).flatten(0, -2)
         steps = steps[~steps.isnan().any(-1)]
         std = steps.std(0)
@@ -258,8 +257,8 @@ class RewardEnsemble(nn.Module):
 
     @staticmethod
     def inputs(obs, actions):
-        """(o, a, a²): from (o, a) alone the net learns no control cost (Ant: correlation 0.2 with 2,800 labels of
-        the control cost only, 0.9 with a²), and the policy then saturates its actions (NOTEBOOK, Ant)."""
+        """(o, a, a²): from (o, a) alone the net learns no control cost, and the policy saturates its actions
+        (benchmark/NOTEBOOK.md, Ant)."""
         return torch.cat([obs, actions, actions.square()], -1)
 
     def member_rewards(self, obs, actions):
@@ -318,24 +317,22 @@ def preference_loss(returns, mu, label_noise):
     return -(mu * log_p_first + (1 - mu) * log_p_second)
 
 
-# How far from --reward-l2 adaptive L2 may go: with a few hundred labels the rule raises L2 to its cap; at 1000x it
-# flattened Reacher's reward, at 10x the model learns on every task of Fig. 1 (benchmark/NOTEBOOK.md).
+# How far from --reward-l2 adaptive L2 may go: 1000x flattened Reacher's reward (benchmark/NOTEBOOK.md)
 L2_RANGE = (0.1, 10.0)
 
 
 def adapt_l2(l2_coef, train_loss, val_loss, factor=1.1, bounds=(0.0, math.inf)):
-    """Raises L2 where validation loss exceeds 1.5x training loss, lowers it below 1.1x (App. A), within `bounds`:
-    unbounded, it grew until it flattened a member for good (3 of PrefPPO's 72 Hopper members)."""
+    """Raises L2 where validation loss exceeds 1.5x training loss, lowers it below 1.1x (App. A), within `bounds`
+    (unbounded, it flattened some members for good: benchmark/NOTEBOOK.md)."""
     ratio = val_loss / train_loss
     adapted = torch.where(ratio > 1.5, l2_coef * factor, torch.where(ratio < 1.1, l2_coef / factor, l2_coef))
     return adapted.clamp(*bounds)
 
 
 class Preferences:
-    """The labelled pairs D (Sec. 2.2.1): segments, mu = P(first preferred), true returns (diagnostics), an anchor's
-    known return (NaN if unknown), and per member a Poisson(1) bootstrap count; a count of 0 (chance 1/e) holds the
-    pair out for that member's validation (Sec. 2.2.3). The run adds its labels through the preference database
-    (prefrl_utils.preference_db), on disk before they count."""
+    """The labelled pairs D (Sec. 2.2.1), as loaded from the preference database: segments, mu = P(first preferred),
+    true returns (diagnostics), an anchor's known return (NaN if unknown), and per member a Poisson(1) bootstrap
+    count; a count of 0 (chance 1/e) holds the pair out for that member's validation (Sec. 2.2.3)."""
 
     def __init__(self, segment_length, obs_dim, act_dim, ensemble_size):
         self.obs = torch.zeros(0, 2, segment_length, obs_dim)
@@ -359,10 +356,9 @@ class Preferences:
 def train_reward_ensemble(
     ensemble, optimizer, D, l2_coef, num_updates, batch_size, label_noise, device, l2_bounds=None, target_loss=None
 ):
-    """Minibatches shared by all members. Each member weights a pair by its bootstrap count, so the pairs it holds
-    out give its validation loss and accuracy; then L2 adapts (App. A). An anchor's known return stands in for its
-    predicted one; a `target_loss` fits the true returns instead (prefrl_utils.targets). Returns the new L2
-    coefficients and, per member, train and val loss, val accuracy."""
+    """Minibatches shared by all members, each weighting a pair by its bootstrap count, so the pairs it holds out give
+    its validation loss and accuracy; then L2 adapts (App. A). An anchor's known return stands in for its predicted
+    one; `target_loss` replaces the comparisons (prefrl_utils.targets). Returns L2 and train, val loss, val accuracy."""
     l2_bounds = l2_bounds or (0.0, math.inf)
     ensemble.train()
     names = ("loss", "weight", "val_loss", "val_weight", "val_correct", "val_decided")
@@ -397,7 +393,7 @@ def train_reward_ensemble(
     train_loss = totals["loss"] / totals["weight"].clamp_min(1)
     val_loss = totals["val_loss"] / totals["val_weight"].clamp_min(1)
     val_accuracy = totals["val_correct"] / totals["val_decided"].clamp_min(1)
-    # App. A's x1.1 per epoch's worth of pairs: a full step after a few minibatches random-walked L2 (Hopper runs)
+    # App. A's x1.1 per epoch's worth of pairs: a full step after a few minibatches random-walked L2
     factor = 1.1 ** min(1.0, num_updates * batch_size / len(D))
     l2_coef = torch.where(totals["val_weight"] > 0, adapt_l2(l2_coef, train_loss, val_loss, factor, l2_bounds), l2_coef)
     return l2_coef, train_loss, val_loss, val_accuracy
@@ -520,9 +516,8 @@ def oracle_label(true_returns):
 
 
 def oracle_teacher(queries: Segments, pool: SegmentPool):
-    """The oracle's labels of the picked pairs, by their true returns, as `D.add`'s mu; and which pairs were answered
-    (all). A B-Pref teacher (prefrl_utils.teachers) and the human's page (prefrl_utils.human_teacher) are called the
-    same way."""
+    """The oracle's labels of the picked pairs, by their true returns, and which pairs were answered (all); B-Pref's
+    teachers (prefrl_utils.teachers) and the human's page (prefrl_utils.human_teacher) are called the same way."""
     return oracle_label(queries.rewards.sum(-1)), torch.ones(len(queries.rewards), dtype=torch.bool)
 
 
