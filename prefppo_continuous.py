@@ -22,7 +22,7 @@ from torch.utils.tensorboard import SummaryWriter
 from prefrl_utils.checkpoint import run_folder, save_checkpoint
 from prefrl_utils.checks import FLAG_RANGES, check_args, check_env, check_ranges
 from prefrl_utils.options import OptionalArgs, uses_bpref
-from prefrl_utils.preference_db import PreferenceDB
+from prefrl_utils.preference_db import mujoco_preference_store
 
 
 @dataclass
@@ -152,8 +152,8 @@ def fill_in_runtime_args(args: Args) -> None:
 
 
 # Environment and the oracle's reward
-# The oracle judges by the standard env's reward, control costs included: a rater sees a limb thrash (NOTEBOOK,
-# Reacher). For the pendulums, rl-teacher's terms for what a rater sees of a balancing pole (its rl_teacher/envs.py).
+# The oracle judges by the standard env's reward, control costs included (a rater sees a limb thrash); for the
+# pendulums, rl-teacher's terms for what a rater sees of a balancing pole (its rl_teacher/envs.py).
 TEACHER_REWARD = {
     "InvertedPendulum": lambda sim: -(sim.data.qpos[1] ** 2),  # the pole's tilt, on steps the env pays 1 each
     "InvertedDoublePendulum": lambda sim: 10 * (sim.data.site_xpos[0, 2] - 1),  # the tip's height above the end's
@@ -250,9 +250,8 @@ class RewardEnsemble(nn.Module):
 
     @torch.no_grad()
     def fit_input_scale(self, obs, actions):
-        """Standardises each input dimension on the given steps, once: raw dimensions differ up to 100x in scale
-        (Reacher), while initialisation, Adam and L2 treat every weight alike. Fixed after, so that a stored segment
-        means the same for the whole run."""
+        """Standardises each input dimension on the given steps, once (raw scales differ up to 100x, while Adam and L2
+        treat every weight alike); fixed after, so that a stored segment means the same for the whole run."""
         steps = self.inputs(obs, actions).flatten(0, -2)
         steps = steps[~steps.isnan().any(-1)]
         std = steps.std(0)
@@ -260,8 +259,8 @@ class RewardEnsemble(nn.Module):
 
     @staticmethod
     def inputs(obs, actions):
-        """(o, a, a²): from (o, a) alone the net learns no control cost (Ant: correlation 0.2 with 2,800 labels of
-        the control cost only, 0.9 with a²), and the policy then saturates its actions (NOTEBOOK, Ant)."""
+        """(o, a, a²): from (o, a) alone the net learns no control cost, and the policy saturates its actions
+        (benchmark/NOTEBOOK.md, Ant)."""
         return torch.cat([obs, actions, actions.square()], -1)
 
     def member_rewards(self, obs, actions):
@@ -320,52 +319,34 @@ def preference_loss(returns, mu, label_noise):
     return -(mu * log_p_first + (1 - mu) * log_p_second)
 
 
-# How far from --reward-l2 adaptive L2 may go: with a few hundred labels the rule raises L2 to its cap; at 1000x it
-# flattened Reacher's reward, at 10x the model learns on every task of Fig. 1 (benchmark/NOTEBOOK.md).
+# How far from --reward-l2 adaptive L2 may go: 1000x flattened Reacher's reward (benchmark/NOTEBOOK.md)
 L2_RANGE = (0.1, 10.0)
 
 
 def adapt_l2(l2_coef, train_loss, val_loss, factor=1.1, bounds=(0.0, math.inf)):
-    """Raises L2 where validation loss exceeds 1.5x training loss, lowers it below 1.1x (App. A), within `bounds`:
-    unbounded, it grew until it flattened a member for good (3 of PrefPPO's 72 Hopper members)."""
+    """Raises L2 where validation loss exceeds 1.5x training loss, lowers it below 1.1x (App. A), within `bounds`
+    (unbounded, it flattened some members for good: benchmark/NOTEBOOK.md)."""
     ratio = val_loss / train_loss
     adapted = torch.where(ratio > 1.5, l2_coef * factor, torch.where(ratio < 1.1, l2_coef / factor, l2_coef))
     return adapted.clamp(*bounds)
 
 
 class Preferences:
-    """The labelled pairs D (Sec. 2.2.1): segments, mu = P(first preferred), true returns (diagnostics), an anchor's
-    known return (NaN if unknown), and per member a Poisson(1) bootstrap count; a count of 0 (chance 1/e) holds the
-    pair out for that member's validation (Sec. 2.2.3). With a `store` (prefrl_utils.preference_db) a label is on
-    disk before it counts, and `sync` loads what others wrote there: the human's page, an earlier run."""
+    """The labelled pairs D (Sec. 2.2.1), as loaded from the preference database: segments, mu = P(first preferred),
+    true returns (diagnostics), an anchor's known return (NaN if unknown), and per member a Poisson(1) bootstrap
+    count; a count of 0 (chance 1/e) holds the pair out for that member's validation (Sec. 2.2.3)."""
 
-    def __init__(self, segment_length, obs_dim, act_dim, ensemble_size, store=None):
+    def __init__(self, segment_length, obs_dim, act_dim, ensemble_size):
         self.obs = torch.zeros(0, 2, segment_length, obs_dim)
         self.actions = torch.zeros(0, 2, segment_length, act_dim)
         self.mu, self.true_returns, self.anchor_returns = torch.zeros(0), torch.zeros(0, 2), torch.zeros(0, 2)
         self.counts = torch.zeros(0, ensemble_size)
-        self.store = store
 
     def __len__(self):
         return len(self.mu)
 
-    def add(self, obs, actions, mu, true_returns, anchor_returns=None, teacher="oracle"):
-        labels = dict(obs=obs, actions=actions, mu=mu, true_returns=true_returns)
-        labels["anchor_returns"] = torch.full_like(true_returns, math.nan) if anchor_returns is None else anchor_returns
-        if self.store is None:
-            self.append(**labels)
-        else:  # on disk first, then in D
-            self.store.persist(teacher, **labels)
-            self.sync()
-
-    def sync(self) -> int:
-        """Loads the labels the store holds that D does not; returns how many."""
-        labels = None if self.store is None else self.store.new_rows()
-        if labels is not None:
-            self.append(**labels)
-        return 0 if labels is None else len(labels["mu"])
-
-    def append(self, obs, actions, mu, true_returns, anchor_returns):
+    def add(self, obs, actions, mu, true_returns, anchor_returns=None):
+        anchor_returns = torch.full_like(true_returns, math.nan) if anchor_returns is None else anchor_returns
         self.obs, self.actions = torch.cat([self.obs, obs]), torch.cat([self.actions, actions])
         self.true_returns = torch.cat([self.true_returns, true_returns])
         self.anchor_returns = torch.cat([self.anchor_returns, anchor_returns])
@@ -374,22 +355,13 @@ class Preferences:
         self.counts[-1, self.counts.sum(0) == 0] = 1  # every member needs at least one training pair
 
 
-def preference_store(path: str, segment_length: int, obs_dim: int, act_dim: int, copy_from=None) -> PreferenceDB:
-    """The database of D's rows on disk: both segments' raw obs and actions, their true and anchors' returns."""
-    blobs = dict(true_returns=(2,), obs=(2, segment_length, obs_dim), actions=(2, segment_length, act_dim))
-    shape = dict(segment_length=segment_length, obs_dim=obs_dim, act_dim=act_dim)
-    return PreferenceDB.open(path, shape, blobs | dict(anchor_returns=(2,)), copy_from)
-
-
 def train_reward_ensemble(
-    ensemble, optimizer, D, l2_coef, num_updates, batch_size, label_noise, device, regression=False, l2_bounds=None
+    ensemble, optimizer, D, l2_coef, num_updates, batch_size, label_noise, device, l2_bounds=None, target_loss=None
 ):
-    """Minibatches shared by all members. Each member weights a pair by its bootstrap count, so the pairs it holds
-    out give its validation loss and accuracy; then L2 adapts (App. A). An anchor's known return stands in for its
-    predicted one. Returns the new L2 coefficients and, per member, train and val loss, val accuracy."""
+    """Minibatches shared by all members, each weighting a pair by its bootstrap count, so the pairs it holds out give
+    its validation loss and accuracy; then L2 adapts (App. A). An anchor's known return stands in for its predicted
+    one; `target_loss` replaces the comparisons (prefrl_utils.targets). Returns L2 and train, val loss, val accuracy."""
     l2_bounds = l2_bounds or (0.0, math.inf)
-    if regression:
-        from prefrl_utils.targets import regression_loss
     ensemble.train()
     names = ("loss", "weight", "val_loss", "val_weight", "val_correct", "val_decided")
     totals = {name: torch.zeros(len(l2_coef), device=device) for name in names}  # over the round, per member
@@ -399,10 +371,10 @@ def train_reward_ensemble(
         returns = ensemble.segment_returns(D.obs[idx].to(device), D.actions[idx].to(device))  # (K, B, 2)
         anchors = D.anchor_returns[idx].to(device)
         returns = torch.where(anchors.isnan(), returns, anchors)
-        if regression:
-            loss = regression_loss(returns, D.true_returns[idx].to(device))
-        else:
+        if target_loss is None:
             loss = preference_loss(returns, mu, label_noise)  # (K, B)
+        else:
+            loss = target_loss(returns, D.true_returns[idx].to(device))
         train_loss = (loss * counts).sum(1) / counts.sum(1).clamp_min(1)
         optimizer.zero_grad()
         (train_loss + l2_coef * ensemble.l2_penalty()).sum().backward()
@@ -423,7 +395,7 @@ def train_reward_ensemble(
     train_loss = totals["loss"] / totals["weight"].clamp_min(1)
     val_loss = totals["val_loss"] / totals["val_weight"].clamp_min(1)
     val_accuracy = totals["val_correct"] / totals["val_decided"].clamp_min(1)
-    # App. A's x1.1 per epoch's worth of pairs: a full step after a few minibatches random-walked L2 (Hopper runs)
+    # App. A's x1.1 per epoch's worth of pairs: a full step after a few minibatches random-walked L2
     factor = 1.1 ** min(1.0, num_updates * batch_size / len(D))
     l2_coef = torch.where(totals["val_weight"] > 0, adapt_l2(l2_coef, train_loss, val_loss, factor, l2_bounds), l2_coef)
     return l2_coef, train_loss, val_loss, val_accuracy
@@ -546,9 +518,8 @@ def oracle_label(true_returns):
 
 
 def oracle_teacher(queries: Segments, pool: SegmentPool):
-    """The oracle's labels of the picked pairs, by their true returns, as `D.add`'s mu; and which pairs were answered
-    (all). A B-Pref teacher (prefrl_utils.teachers) and the human's page (prefrl_utils.human_teacher) are called the
-    same way."""
+    """The oracle's labels of the picked pairs, by their true returns, and which pairs were answered (all); B-Pref's
+    teachers (prefrl_utils.teachers) and the human's page (prefrl_utils.human_teacher) are called the same way."""
     return oracle_label(queries.rewards.sum(-1)), torch.ones(len(queries.rewards), dtype=torch.bool)
 
 
@@ -673,17 +644,22 @@ if __name__ == "__main__":
         l2_coef = torch.full((args.ensemble_size,), args.reward_l2, device=device)
         train_loss = val_loss = val_accuracy = torch.full((args.ensemble_size,), math.nan)
         fitting = dict(batch_size=args.reward_batch_size, label_noise=args.label_noise, device=device)
-        l2_bounds = tuple(f * args.reward_l2 for f in L2_RANGE)
-        fitting.update(regression=args.reward_loss == "regression", l2_bounds=l2_bounds)
+        fitting["l2_bounds"] = tuple(f * args.reward_l2 for f in L2_RANGE)
+        if args.reward_loss == "regression":
+            from prefrl_utils.targets import regression_loss
+
+            fitting["target_loss"] = regression_loss
         fit_reward = functools.partial(train_reward_ensemble, reward_ensemble, reward_optimizer, **fitting)
         L, db_path = args.segment_length, f"{run_dir}/preferences.sqlite"
         # every label on disk before it counts: a killed run keeps them all; a resumed run has --preferences' already
-        store = preference_store(db_path, L, obs_dim, act_dim, copy_from=None if args.resume else args.preferences)
-        D = Preferences(L, obs_dim, act_dim, args.ensemble_size, store)
-        num_asked = D.sync()
+        copy_from = None if args.resume else args.preferences
+        store = mujoco_preference_store(db_path, L, obs_dim, act_dim, copy_from)
+        D = Preferences(L, obs_dim, act_dim, args.ensemble_size)
+        num_asked = store.sync(D)
         pool = SegmentPool(args.pool_rollouts, L)
+        initial_pool, anchor_pool = pool, None  # where the initial labels are asked: the random policy's rollouts
         if dataset is not None:
-            offline_pool, anchor_pool = offline.offline_pools(dataset, L, args.anchor_fraction, SegmentPool)
+            initial_pool, anchor_pool = offline.offline_pools(dataset, L, args.anchor_fraction, SegmentPool)
         label_queries = oracle_teacher
         if uses_bpref(args):
             from prefrl_utils.teachers import bpref_teacher
@@ -711,18 +687,19 @@ if __name__ == "__main__":
     discounted_return, learned_return = np.zeros(args.num_envs), np.zeros(args.num_envs)
     recorder = offline.Recorder(args.save_dataset) if args.save_dataset else None
 
-    def trained():
-        """What a checkpoint saves and --resume restores, besides the counters."""
-        nets = dict(agent=agent, optimizer=optimizer)
-        return nets | (dict(reward_ensemble=reward_ensemble, reward_optimizer=reward_optimizer) if preferences else {})
+    def run_state():
+        """What a checkpoint saves and --resume restores, besides the iteration (the labels are on disk already)."""
+        state = dict(agent=agent, optimizer=optimizer, global_step=global_step, num_asked=num_asked)
+        state.update(obs_rms=obs_rms, return_rms=return_rms, discounted=discounted_return)
+        if preferences:  # the bootstrap counts too: redrawn, a member would validate on pairs it trained on
+            state.update(reward_ensemble=reward_ensemble, reward_optimizer=reward_optimizer)
+            state.update(l2_coef=l2_coef, bootstrap_counts=D.counts)
+        return state
 
     # TRY NOT TO MODIFY: start the game
     global_step, start_iteration = 0, 0
     if args.resume:
-        restore(checkpoint, **trained(), **(dict(l2_coef=l2_coef) if preferences else {}))
-        if preferences:  # the same held-out pairs as before: redrawn, a member would validate on pairs it trained on
-            saved_counts = checkpoint.get("bootstrap_counts", D.counts[:0])  # none in a checkpoint of before 2026-12-18
-            D.counts[: len(saved_counts)] = saved_counts
+        restore(checkpoint, **run_state())  # the networks, optimizers and tensors, in place
         start_iteration, global_step = checkpoint["iteration"], checkpoint["global_step"]
         obs_rms, return_rms = checkpoint["obs_rms"], checkpoint["return_rms"]
         discounted_return, num_asked = checkpoint["discounted"], max(checkpoint.get("num_asked", 0), num_asked)
@@ -737,13 +714,6 @@ if __name__ == "__main__":
         labels_wanted, rl_total_steps=rl_total_steps, horizon=args.label_schedule_horizon, **budget
     )
     initial = wanted = schedule(0)  # the labels asked before RL; those the schedule wants by now
-
-    def save_progress(iteration: int):
-        """What --resume needs, as it is after `iteration` (the labels are on disk already)."""
-        progress = dict(args=vars(args), iteration=iteration, global_step=global_step, num_asked=num_asked)
-        progress.update(obs_rms=obs_rms, return_rms=return_rms, discounted=discounted_return, **trained())
-        reward_fit = dict(l2_coef=l2_coef, bootstrap_counts=D.counts) if preferences else {}
-        save_checkpoint(f"{run_dir}/checkpoint.pt", **progress, **reward_fit)
 
     def rollout(policy_learns: bool):
         """CleanRL's rollout; returns the actions the env executed. The random policy's states stay out of the
@@ -792,8 +762,8 @@ if __name__ == "__main__":
         """Asks the teacher the queries the schedule wants by now and adds the answers to D ("can't tell" is dropped,
         Sec. 2.2.1); returns how many were asked. A human gets a few at a time, and answers while RL goes on (Sec.
         2.1). With an anchor pool, each pair's second segment is an anchor, of known return."""
-        D.sync()  # the human's answers, which the page's thread committed since
-        num_new = wanted - num_asked if human is None else human_teacher.num_new(human, wanted, D.store)
+        store.sync(D)  # the human's answers, which the page's thread committed since
+        num_new = wanted - num_asked if human is None else human_teacher.num_new(human, wanted, store)
         if num_new <= 0:
             return 0
         # the pairs the ensemble disputes most, of --candidate-multiplier times as many drawn (Sec. 2.2.4)
@@ -808,10 +778,12 @@ if __name__ == "__main__":
         queries = Segments(*(column[picked] for column in candidates))
         mu, answered = label_queries(queries, from_pool)
         if answered.any():
-            true_returns = queries.rewards[answered].sum(-1)
-            told = None if anchors is None else offline.anchor_returns(true_returns)
-            labels = dict(obs=queries.obs[answered], actions=queries.actions[answered], mu=mu, anchor_returns=told)
-            D.add(**labels, true_returns=true_returns, teacher=args.teacher)
+            labels = dict(obs=queries.obs[answered], actions=queries.actions[answered], mu=mu)
+            labels["true_returns"] = queries.rewards[answered].sum(-1)
+            if anchors is not None:  # the second segment's return, which the reward model is told
+                labels["anchor_returns"] = offline.anchor_returns(labels["true_returns"])
+            store.persist(args.teacher, **labels)  # on disk first, then in D
+            store.sync(D)
         return num_new
 
     def log_reward_model():
@@ -825,7 +797,7 @@ if __name__ == "__main__":
 
     # Random-policy phase (App. A.1): rollouts of the initial policy fill the pool the first labels are cut from
     for iteration in range(start_iteration + 1, args.num_random_iterations + 1):
-        save_progress(iteration - 1)
+        save_checkpoint(f"{run_dir}/checkpoint.pt", args=vars(args), iteration=iteration - 1, **run_state())
         executed_actions = rollout(policy_learns=False)
         pool.add(raw_obs, executed_actions, rewards, sim_states, episode_ends, terminations)
         sps = int((global_step - start_step) / (time.time() - start_time))
@@ -837,9 +809,8 @@ if __name__ == "__main__":
     # Initial labels (App. A.1): a quarter of the budget on the random policy's segments (or a dataset's), and epochs
     # over them before RL starts; RL waits for a human's answers
     if preferences and start_iteration < max(args.num_random_iterations, 1):
-        initial_pool, anchors = (pool, None) if dataset is None else (offline_pool, anchor_pool)
         reward_ensemble.fit_input_scale(*initial_pool.steps())
-        num_asked += ask_labels(initial, initial_pool, anchors)
+        num_asked += ask_labels(initial, initial_pool, anchor_pool)
         if human is not None:
             num_asked += human_teacher.wait_for_labels(human, D, initial, lambda: ask_labels(initial, pool))
         epoch = math.ceil(len(D) / args.reward_batch_size)  # minibatches
@@ -855,7 +826,7 @@ if __name__ == "__main__":
 
     # RL: PPO on r̂, while the teacher is asked and r̂ refitted (three asynchronous processes in the paper, Sec. 2.1)
     for iteration in range(max(start_iteration, args.num_random_iterations) + 1, args.num_iterations + 1):
-        save_progress(iteration - 1)
+        save_checkpoint(f"{run_dir}/checkpoint.pt", args=vars(args), iteration=iteration - 1, **run_state())
         rl_iteration = iteration - args.num_random_iterations
         # Annealing the rate if instructed to do so.
         if args.anneal_lr:
@@ -995,9 +966,7 @@ if __name__ == "__main__":
     if args.eval_episodes > 0:
         from prefrl_utils.evals import evaluate_agent
 
-        eval_returns = evaluate_agent(agent, lambda raw_obs: normalize_obs(raw_obs, obs_rms), args, device)
-        for episode, episode_return in enumerate(eval_returns):
-            writer.add_scalar("eval/episodic_return", episode_return, episode)
+        eval_returns = evaluate_agent(agent, lambda raw_obs: normalize_obs(raw_obs, obs_rms), args, device, writer)
         summary += f"; final deterministic policy {np.mean(eval_returns):.1f} over {args.eval_episodes} episodes"
     if recorder is not None:
         recorder.save()
