@@ -215,6 +215,18 @@ def normalize_obs(raw_obs: np.ndarray, obs_rms: RunningMeanStd) -> np.ndarray:
     return np.clip((raw_obs - obs_rms.mean) / np.sqrt(obs_rms.var + 1e-8), -10, 10)
 
 
+def scale_rewards(rewards, terminations, return_rms: RunningMeanStd, discounted_return: np.ndarray, gamma: float):
+    """CleanRL's NormalizeReward and clip, outside the env, on a rollout's rewards (T, E), so that both reward sources
+    meet the same PPO with its tuned defaults; returns them scaled, and the discounted return carried on."""
+    step_rewards, step_terminations = rewards.cpu().numpy(), terminations.cpu().numpy()
+    scaled_rewards = np.zeros_like(step_rewards)
+    for step in range(len(step_rewards)):
+        discounted_return = discounted_return * gamma * (1 - step_terminations[step]) + step_rewards[step]
+        return_rms.update(discounted_return)
+        scaled_rewards[step] = np.clip(step_rewards[step] / np.sqrt(return_rms.var + 1e-8), -10, 10)
+    return torch.tensor(scaled_rewards, device=rewards.device), discounted_return
+
+
 # Reward ensemble (Sec. 2.2.3, App. A.1)
 class EnsembleLinear(nn.Module):
     """K independent linear layers applied in one batched matmul, so the whole ensemble trains in one pass."""
@@ -382,15 +394,8 @@ def train_reward_ensemble(
         with torch.no_grad():
             held_out, decided = (counts == 0).float(), (mu != 0.5).float()
             correct = ((returns[..., 0] > returns[..., 1]).float() == mu).float()
-            batch = dict(
-                loss=loss * counts,
-                weight=counts,
-                val_loss=loss * held_out,
-                val_weight=held_out,
-                val_correct=correct * held_out * decided,
-                val_decided=held_out * decided,
-            )
-            for name, value in batch.items():
+            batch = [loss * counts, counts, loss * held_out, held_out, correct * held_out * decided, held_out * decided]
+            for name, value in zip(names, batch, strict=True):
                 totals[name] += value.sum(1)
     train_loss = totals["loss"] / totals["weight"].clamp_min(1)
     val_loss = totals["val_loss"] / totals["val_weight"].clamp_min(1)
@@ -652,24 +657,18 @@ if __name__ == "__main__":
         fit_reward = functools.partial(train_reward_ensemble, reward_ensemble, reward_optimizer, **fitting)
         L, db_path = args.segment_length, f"{run_dir}/preferences.sqlite"
         # every label on disk before it counts: a killed run keeps them all; a resumed run has --preferences' already
-        copy_from = None if args.resume else args.preferences
-        store = mujoco_preference_store(db_path, L, obs_dim, act_dim, copy_from)
+        store = mujoco_preference_store(db_path, L, obs_dim, act_dim, None if args.resume else args.preferences)
         D = Preferences(L, obs_dim, act_dim, args.ensemble_size)
         num_asked = store.sync(D)
         pool = SegmentPool(args.pool_rollouts, L)
-        initial_pool, anchor_pool = pool, None  # where the initial labels are asked: the random policy's rollouts
+        initial_pool = pool  # where the initial labels are asked: the random policy's rollouts, or a dataset's
         if dataset is not None:
-            initial_pool, anchor_pool = offline.offline_pools(dataset, L, args.anchor_fraction, SegmentPool)
+            initial_pool = offline.initial_pool(dataset, L, args.anchor_fraction, SegmentPool)
         label_queries = oracle_teacher
-        if uses_bpref(args):
-            from prefrl_utils.teachers import bpref_teacher
+        if args.teacher != "oracle" or uses_bpref(args):  # B-Pref's simulated teachers, or a human's page
+            from prefrl_utils import human_teacher, teachers
 
-            label_queries = bpref_teacher(args)
-        if args.teacher == "human":
-            from prefrl_utils import human_teacher
-
-            human = human_teacher.start(args, store)
-            label_queries = human_teacher.page_teacher(human, clips=lambda queries: queries.states)
+            label_queries, human = teachers.chosen_teacher(args, store, clips=lambda queries: queries.states)
 
     # ALGO Logic: Storage setup
     obs = torch.zeros((args.num_steps, args.num_envs, obs_dim)).to(device)
@@ -758,35 +757,34 @@ if __name__ == "__main__":
             recorder.add(raw_obs, executed_actions, rewards, episode_ends)
         return executed_actions
 
-    def ask_labels(wanted: int, from_pool: SegmentPool, anchors=None) -> int:
-        """Asks the teacher the queries the schedule wants by now and adds the answers to D ("can't tell" is dropped,
-        Sec. 2.2.1); returns how many were asked. A human gets a few at a time, and answers while RL goes on (Sec.
-        2.1). With an anchor pool, each pair's second segment is an anchor, of known return."""
+    def ask_labels(wanted: int, from_pool: SegmentPool) -> int:
+        """Asks the teacher the queries the schedule wants by now, adds the answers to D ("can't tell" is dropped, Sec.
+        2.2.1) and returns how many were asked. A human gets a few at a time and answers while RL goes on (Sec. 2.1)."""
         store.sync(D)  # the human's answers, which the page's thread committed since
         num_new = wanted - num_asked if human is None else human_teacher.num_new(human, wanted, store)
         if num_new <= 0:
             return 0
         # the pairs the ensemble disputes most, of --candidate-multiplier times as many drawn (Sec. 2.2.4)
-        num_candidates = num_new * args.candidate_multiplier
-        if anchors is None:
-            candidates = from_pool.sample_pairs(num_candidates)
-        else:
-            candidates = offline.anchored_pairs(from_pool, anchors, num_candidates)
+        candidates = from_pool.sample_pairs(num_new * args.candidate_multiplier)
         seg_obs, seg_actions = candidates.obs.to(device), candidates.actions.to(device)
-        picker = dict(query_selection=args.query_selection, diverse_multiplier=args.diverse_multiplier, asked_obs=D.obs)
-        picked = pick_queries(reward_ensemble, seg_obs, seg_actions, num_new, **picker)
+        picked = pick_queries(
+            reward_ensemble, seg_obs, seg_actions, num_new, args.query_selection, args.diverse_multiplier, D.obs
+        )
         queries = Segments(*(column[picked] for column in candidates))
         mu, answered = label_queries(queries, from_pool)
         if answered.any():
             labels = dict(obs=queries.obs[answered], actions=queries.actions[answered], mu=mu)
             labels["true_returns"] = queries.rewards[answered].sum(-1)
-            if anchors is not None:  # the second segment's return, which the reward model is told
+            if args.anchor_fraction and from_pool is initial_pool:  # an anchor's return, which the reward model is told
                 labels["anchor_returns"] = offline.anchor_returns(labels["true_returns"])
             store.persist(args.teacher, **labels)  # on disk first, then in D
             store.sync(D)
         return num_new
 
-    def log_reward_model():
+    def log_reward_model(r_hat=None):
+        """The labels and the last fit; with a rollout's r̂, its correlation with the oracle's reward, and the return
+        under r̂ of each episode that ended."""
+        global learned_return
         writer.add_scalar("reward/labels", len(D), global_step)
         writer.add_scalar("reward/queries", num_asked, global_step)
         losses = dict(train_loss=train_loss, val_loss=val_loss, val_accuracy=val_accuracy, l2_coef=l2_coef)
@@ -794,6 +792,15 @@ if __name__ == "__main__":
             writer.add_scalar(f"reward/{name}", value.mean().item(), global_step)
         if human is not None:
             human_teacher.update_status(human, len(D), wanted, val_accuracy.mean().item())
+        if r_hat is None:
+            return
+        correlation = torch.corrcoef(torch.stack([r_hat.flatten(), rewards.flatten()]))[0, 1]
+        writer.add_scalar("reward/true_reward_correlation", correlation.item(), global_step)
+        for step, step_rewards in enumerate(r_hat.cpu().numpy()):
+            learned_return += step_rewards
+            for i in np.flatnonzero(episode_ends[step].cpu().numpy()):
+                writer.add_scalar("charts/learned_return", learned_return[i], global_step)
+                learned_return[i] = 0.0
 
     # Random-policy phase (App. A.1): rollouts of the initial policy fill the pool the first labels are cut from
     for iteration in range(start_iteration + 1, args.num_random_iterations + 1):
@@ -810,7 +817,7 @@ if __name__ == "__main__":
     # over them before RL starts; RL waits for a human's answers
     if preferences and start_iteration < max(args.num_random_iterations, 1):
         reward_ensemble.fit_input_scale(*initial_pool.steps())
-        num_asked += ask_labels(initial, initial_pool, anchor_pool)
+        num_asked += ask_labels(initial, initial_pool)
         if human is not None:
             num_asked += human_teacher.wait_for_labels(human, D, initial, lambda: ask_labels(initial, pool))
         epoch = math.ceil(len(D) / args.reward_batch_size)  # minibatches
@@ -845,24 +852,13 @@ if __name__ == "__main__":
                 l2_coef, train_loss, val_loss, val_accuracy = fit_reward(D, l2_coef, args.reward_updates)
             # relabel the rollout with r̂: the members normalised, averaged, normalised again (Sec. 2.2.3)
             r_hat = learned_rewards(reward_ensemble, D, raw_obs, executed_actions)
-            log_reward_model()
-            correlation = torch.corrcoef(torch.stack([r_hat.flatten(), rewards.flatten()]))[0, 1]
-            writer.add_scalar("reward/true_reward_correlation", correlation.item(), global_step)
+            log_reward_model(r_hat)
 
-        # Scale rewards by the running std of the discounted return, exactly as CleanRL's NormalizeReward and
-        # TransformReward(clip 10) do, so both reward sources meet the same PPO with its tuned defaults.
-        step_rewards, step_terminations = (r_hat if preferences else rewards).cpu().numpy(), terminations.cpu().numpy()
-        scaled_rewards = np.zeros_like(step_rewards)
-        for step in range(args.num_steps):
-            discounted_return = discounted_return * args.gamma * (1 - step_terminations[step]) + step_rewards[step]
-            return_rms.update(discounted_return)
-            scaled_rewards[step] = np.clip(step_rewards[step] / np.sqrt(return_rms.var + 1e-8), -10, 10)
-            learned_return += step_rewards[step]
-            for i in np.flatnonzero(episode_ends[step].cpu().numpy()) if preferences else []:
-                writer.add_scalar("charts/learned_return", learned_return[i], global_step)
-                learned_return[i] = 0.0
+        # Scale rewards by the running std of the discounted return, as CleanRL's NormalizeReward does
+        paid = r_hat if preferences else rewards
+        scaled_rewards, discounted_return = scale_rewards(paid, terminations, return_rms, discounted_return, args.gamma)
         # a time limit's step earns the discounted value of the state it cut off, as if the episode went on
-        scaled_rewards = torch.tensor(scaled_rewards, device=device) + args.gamma * cut_off_values
+        scaled_rewards = scaled_rewards + args.gamma * cut_off_values
 
         # bootstrap value if not done
         with torch.no_grad():

@@ -28,7 +28,7 @@ SCRIPT = Path(__file__).resolve().parents[1] / "prefppo_continuous.py"
 RELABEL = "r_hat = learned_rewards(reward_ensemble, D, raw_obs, executed_actions)\n"
 # what --random-phase-only takes out: ASK, the teacher, and with it every label and reward-model update; and in ENVS
 # the `preferences` that makes the env pay the oracle's reward instead of its own
-ASK = "num_candidates = num_new * args.candidate_multiplier"
+ASK = "candidates = from_pool.sample_pairs(num_new * args.candidate_multiplier)"
 ENVS = "make_env(args.env_id, i, args.capture_video, run_name, args.fixed_horizon, preferences)"
 
 if __name__ == "__main__":

@@ -102,6 +102,27 @@ def offline_pools(dataset, segment_length: int, anchor_fraction: float, make_poo
     return pools
 
 
+def initial_pool(dataset, segment_length: int, anchor_fraction: float, make_pool):
+    """Where the initial labels are asked instead of the random policy's rollouts: the dataset's segments, each paired
+    with an anchor where `anchor_fraction` is given."""
+    pool, anchor_pool = offline_pools(dataset, segment_length, anchor_fraction, make_pool)
+    return pool if anchor_pool is None else AnchoredPool(pool, anchor_pool)
+
+
+class AnchoredPool:
+    """The dataset's pool, but its pairs are `anchored_pairs`: the script's `ask_labels` draws them as it draws a
+    SegmentPool's, and tells the reward model their `anchor_returns`."""
+
+    def __init__(self, pool, anchor_pool):
+        self.pool, self.anchor_pool = pool, anchor_pool
+
+    def __getattr__(self, name):  # steps, step_rewards, segment_length: the dataset pool's
+        return getattr(self.pool, name)
+
+    def sample_pairs(self, num_pairs: int):
+        return anchored_pairs(self.pool, self.anchor_pool, num_pairs)
+
+
 def sample_segments(pool, num: int):
     """Uniform over the pool's valid segments."""
     return pool.cut(torch.randint(pool.num_segments(), (num,)))

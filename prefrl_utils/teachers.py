@@ -45,6 +45,18 @@ def bpref_teacher(args):
     return label
 
 
+def chosen_teacher(args, store, clips):
+    """The teacher of `--teacher` where it is not the paper's oracle, called as the scripts' `oracle_teacher` is, and
+    the human's labeling page (None for a simulated teacher): a B-Pref preset, or the human, whose clips are drawn
+    from what `clips(queries)` gives and whose answers go to the preference database `store`."""
+    if args.teacher != "human":
+        return bpref_teacher(args), None
+    from prefrl_utils import human_teacher
+
+    human = human_teacher.start(args, store)
+    return human_teacher.page_teacher(human, clips), human
+
+
 def check_args(args):
     """A one-line error for what only the oracle can do (the parameters' ranges: checks.FLAG_RANGES, the presets'
     values are in them)."""
