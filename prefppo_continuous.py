@@ -708,10 +708,12 @@ if __name__ == "__main__":
     envs.action_space.seed(args.seed + start_iteration)
     next_done = torch.zeros(args.num_envs).to(device)
     rl_total_steps = (args.num_iterations - args.num_random_iterations) * args.batch_size
-    budget = dict(num_labels=args.num_labels, initial_fraction=args.initial_label_fraction)
-    schedule = functools.partial(
-        labels_wanted, rl_total_steps=rl_total_steps, horizon=args.label_schedule_horizon, **budget
-    )
+
+    def schedule(rl_step: int) -> int:
+        """The labels the schedule wants by RL step `rl_step` (App. A.1)."""
+        horizon = args.label_schedule_horizon
+        return labels_wanted(rl_step, rl_total_steps, args.num_labels, args.initial_label_fraction, horizon)
+
     initial = wanted = schedule(0)  # the labels asked before RL; those the schedule wants by now
 
     def rollout(policy_learns: bool):

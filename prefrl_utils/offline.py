@@ -110,8 +110,8 @@ def initial_pool(dataset, segment_length: int, anchor_fraction: float, make_pool
 
 
 class AnchoredPool:
-    """The dataset's pool, but its pairs are `anchored_pairs`: the script's `ask_labels` draws them as it draws a
-    SegmentPool's, and tells the reward model their `anchor_returns`."""
+    """The dataset's pool whose pairs are `anchored_pairs`, drawn as a SegmentPool's are; the script tells the reward
+    model their `anchor_returns`."""
 
     def __init__(self, pool, anchor_pool):
         self.pool, self.anchor_pool = pool, anchor_pool
