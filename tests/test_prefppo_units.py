@@ -27,6 +27,7 @@ from prefppo_continuous import (
     oracle_label,
     pick_queries,
     preference_loss,
+    scale_rewards,
     train_reward_ensemble,
     truncation_values,
 )
@@ -469,3 +470,31 @@ def test_a_time_limit_pays_the_value_of_the_state_it_cut_off_and_a_termination_p
             break
     assert terminated.all() and not truncated.any()
     assert truncation_values(Agent(pendulum), infos, terminated, truncated, RunningMeanStd(shape=(4,)), "cpu") == 0
+
+
+def test_reward_scaling_is_gymnasiums_normalize_reward_then_a_clip_at_ten():
+    rng = np.random.default_rng(0)
+    rewards = rng.normal(3.0, 20.0, size=40)  # large enough that some scaled rewards reach the clip
+    terminations = rng.random(40) < 0.1
+
+    class Scripted(gym.Env):  # pays the rewards above, one a step, and terminates where they say
+        observation_space, action_space = gym.spaces.Box(-1, 1, (1,)), gym.spaces.Box(-1, 1, (1,))
+
+        def reset(self, seed=None, options=None):
+            return np.zeros(1, dtype=np.float32), {}
+
+        def step(self, action):
+            self.t = getattr(self, "t", -1) + 1
+            return np.zeros(1, dtype=np.float32), rewards[self.t], bool(terminations[self.t]), False, {}
+
+    env = gym.wrappers.NormalizeReward(Scripted(), gamma=0.99)
+    expected = [float(np.clip(env.step(np.zeros(1))[1], -10, 10)) for _ in range(40)]
+    scaled, discounted = scale_rewards(
+        torch.tensor(rewards, dtype=torch.float32)[:, None],
+        torch.tensor(terminations, dtype=torch.float32)[:, None],
+        RunningMeanStd(shape=()),
+        np.zeros(1),
+        0.99,
+    )
+    assert scaled.shape == (40, 1) and scaled.flatten().tolist() == pytest.approx(expected, rel=1e-5)
+    assert 10.0 in scaled.abs() and discounted == pytest.approx(env.discounted_reward, rel=1e-5)
