@@ -81,8 +81,8 @@ class Args(OptionalArgs):  # the optional features' flags (--resume, --teacher-b
     """the maximum norm for the gradient clipping"""
     target_kl: float | None = None
     """the target KL divergence threshold"""
-    bootstrap_truncation: bool = False
-    """if toggled, a time limit is not an end: PPO bootstraps from the value of the state it cut off (not CleanRL's)"""
+    bootstrap_truncation: bool = True
+    """a time limit is not an end: PPO bootstraps from the value of the state it cut off (off: CleanRL's PPO)"""
 
     # Preference learning arguments (Sec. 2.2 and App. A.1 of the paper)
     reward_source: Literal["pref", "env"] = "pref"
