@@ -704,10 +704,10 @@ if __name__ == "__main__":
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
     # the preference database and the labeling page first: a bad --preferences or --label-port fails before ALE starts
-    preferences = args.reward_source == "pref"
+    learn_reward = args.reward_source == "pref"  # A2C on r̂; else on the clipped score
     num_asked = 0  # queries put to the teacher: the budget counts skipped ones too (B-Pref)
     human, trainer = None, None  # a human's labeling page; with --async-reward, the reward trainer's process
-    if preferences:
+    if learn_reward:
         L, db_path = args.segment_length, f"{run_dir}/preferences.sqlite"
         # every label on disk before it counts: a killed run keeps them all; a resumed run has --preferences' already
         game = gym.spec(args.env_id).kwargs["game"]
@@ -728,7 +728,7 @@ if __name__ == "__main__":
     # env setup: one endless episode per env for preference learning (App. A), the standard env for the baseline.
     # SAME_STEP autoreset keeps every stored step a real transition (gymnasium 1.x defaults to NEXT_STEP).
     envs = gym.vector.SyncVectorEnv(
-        [make_env(args.env_id, i, args.capture_video, run_name, preferences) for i in range(args.num_envs)],
+        [make_env(args.env_id, i, args.capture_video, run_name, learn_reward) for i in range(args.num_envs)],
         autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
     )
     obs_shape = envs.single_observation_space.shape
@@ -737,7 +737,7 @@ if __name__ == "__main__":
     # baselines' RMSProp floors the root at sqrt(1e-5), as --rmsprop-eps does here; torch's eps=1e-5 moves a weight of
     # near-zero gradient at full speed, and a Pong run's network died of it at 15.3M frames (benchmark/NOTEBOOK.md)
     optimizer = optim.RMSprop(agent.parameters(), lr=args.learning_rate, alpha=args.rmsprop_alpha, eps=args.rmsprop_eps)
-    if preferences:
+    if learn_reward:
         # what A2C's rewards come from: the latest version of the fitted ensemble, normalised on the pool
         reward_ensemble = RewardEnsemble(args.ensemble_size, args.reward_dropout).to(device)
         fitter = None if args.async_reward else RewardFitter(D, args, device)
@@ -764,28 +764,28 @@ if __name__ == "__main__":
     values = torch.zeros((args.num_steps, args.num_envs)).to(device)
     learned_return = np.zeros(args.num_envs)
 
-    def trained():
+    def run_state():
         """What a checkpoint saves and --resume restores, besides the counters."""
-        return dict(agent=agent, optimizer=optimizer) | (dict(reward_ensemble=reward_ensemble) if preferences else {})
+        return dict(agent=agent, optimizer=optimizer) | (dict(reward_ensemble=reward_ensemble) if learn_reward else {})
 
     # TRY NOT TO MODIFY: start the game
     global_step, start_iteration, seed = 0, 0, args.seed
     if args.resume:
-        restore(checkpoint, **trained())
+        restore(checkpoint, **run_state())
         start_iteration, global_step = checkpoint["iteration"], checkpoint["global_step"]
-        if preferences:
+        if learn_reward:
             fitter_state, reward_credit = checkpoint["reward_fitter"], checkpoint["reward_credit"]
             if fitter is not None and fitter_state is not None:
                 fitter.load_state_dict(fitter_state)
             num_asked = max(checkpoint.get("num_asked", 0), D.num_added)
         # new random numbers, or a run resumed before RL would replay its random-policy phase exactly and ask the
         # rater the pairs answered already; the same point with the same labels gives the same ones
-        seed += start_iteration + (D.num_added if preferences else 0)
+        seed += start_iteration + (D.num_added if learn_reward else 0)
         random.seed(seed)
         np.random.seed(seed)
         torch.manual_seed(seed)
-        labels = f" with {D.num_added} labels" if preferences else ""
-        replay = ", the random-policy phase again (nothing learnt yet)" if start_iteration == 0 and preferences else ""
+        labels = f" with {D.num_added} labels" if learn_reward else ""
+        replay = ", the random-policy phase again (nothing learnt yet)" if start_iteration == 0 and learn_reward else ""
         print(f"resumed {run_dir} at global_step={global_step}{labels}{replay}")
     start_time, start_step, checkpoint_time = time.time(), global_step, time.time()
     rl_start_time, rl_start_step = start_time, start_step  # preference learning resets them when RL starts
@@ -798,12 +798,12 @@ if __name__ == "__main__":
     schedule = partial(
         labels_wanted, rl_total_frames=FRAME_SKIP * rl_total_steps, horizon=args.label_schedule_horizon, **budget
     )
-    wanted = D.num_added if preferences else 0  # labels the schedule wants by now, until the first rollout says
+    wanted = D.num_added if learn_reward else 0  # labels the schedule wants by now, until the first rollout says
 
     def save_progress(iteration: int):
         """What --resume needs, as it is after `iteration` (the labels are on disk already)."""
-        progress = dict(args=vars(args), iteration=iteration, global_step=global_step, **trained())
-        if preferences:
+        progress = dict(args=vars(args), iteration=iteration, global_step=global_step, **run_state())
+        if learn_reward:
             progress.update(reward_fitter=fitter_state, reward_credit=reward_credit, num_asked=num_asked)
         save_checkpoint(f"{run_dir}/checkpoint.pt", **progress)
 
@@ -909,7 +909,7 @@ if __name__ == "__main__":
 
     # Initial labels (App. A.2): asked on the random policy's segments, and epochs over them before RL starts; RL waits
     # for a human's answers
-    if preferences and start_iteration < args.num_random_iterations:
+    if learn_reward and start_iteration < args.num_random_iterations:
         wanted = schedule(0)
         num_asked += ask_labels(wanted)
         if human is not None:
@@ -940,7 +940,7 @@ if __name__ == "__main__":
             optimizer.param_groups[0]["lr"] = frac * args.learning_rate
         rollout(policy_learns=True)
 
-        if preferences:
+        if learn_reward:
             # relabel the rollout with r̂ by the version in use (Sec. 2.2.1); the pool keeps each member's reward too
             rewards, member_rewards = learned_rewards(reward_ensemble, obs, args.reward_std)
             pool.add(obs, actions, true_rewards, episode_ends, member_rewards)
@@ -1021,21 +1021,21 @@ if __name__ == "__main__":
         writer.add_scalar("losses/entropy", entropy_loss.item(), global_step)
         writer.add_scalar("losses/explained_variance", explained_var, global_step)
         sps = int((global_step - rl_start_step) / (time.time() - rl_start_time))  # RL's pace, not pre-training's
-        labels = f", labels={D.num_added} (wanted now {wanted}, budget {args.num_labels}), " if preferences else ""
-        if preferences:
+        labels = f", labels={D.num_added} (wanted now {wanted}, budget {args.num_labels}), " if learn_reward else ""
+        if learn_reward:
             labels += f"reward v{in_use['version']} ({in_use['trainer_pairs_per_second']:.1f} pairs/s), "
             labels += f"reward_val_accuracy={in_use['val_accuracy']:.3f}"
         print(f"global_step={global_step}, SPS={sps}{labels}")
         writer.add_scalar("charts/SPS", sps, global_step)
 
     summary = f"done: {global_step} steps in {(time.time() - start_time) / 60:.0f} min"
-    if preferences:
+    if learn_reward:
         summary += f"; {D.num_added} labels of the budget's {args.num_labels} ({num_asked} asked), in {db_path}"
     if args.save_model:
         from prefrl_utils.checkpoint import save_model
 
         reward_model = {}
-        if preferences:  # fitted to the database's first `reward_labels` rows; the last (--label-buffer-size at most)
+        if learn_reward:  # fitted to the database's first `reward_labels` rows; the last (--label-buffer-size at most)
             # had these bootstrap counts
             reward_model = dict(reward_ensemble=reward_ensemble, reward_labels=fitter_state["labels"])
             reward_model["bootstrap_counts"] = fitter_state["bootstrap_counts"]

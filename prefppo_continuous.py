@@ -210,23 +210,6 @@ def make_env(env_id, idx, capture_video, run_name, fixed_horizon, oracle_reward=
     return thunk
 
 
-def normalize_obs(raw_obs: np.ndarray, obs_rms: RunningMeanStd) -> np.ndarray:
-    """CleanRL's NormalizeObservation and clip, outside the env: the reward model gets the raw observations."""
-    return np.clip((raw_obs - obs_rms.mean) / np.sqrt(obs_rms.var + 1e-8), -10, 10)
-
-
-def scale_rewards(rewards, terminations, return_rms: RunningMeanStd, discounted_return: np.ndarray, gamma: float):
-    """CleanRL's NormalizeReward and clip, outside the env, on a rollout's rewards (T, E), so that both reward sources
-    meet the same PPO with its tuned defaults; returns them scaled, and the discounted return carried on."""
-    step_rewards, step_terminations = rewards.cpu().numpy(), terminations.cpu().numpy()
-    scaled_rewards = np.zeros_like(step_rewards)
-    for step in range(len(step_rewards)):
-        discounted_return = discounted_return * gamma * (1 - step_terminations[step]) + step_rewards[step]
-        return_rms.update(discounted_return)
-        scaled_rewards[step] = np.clip(step_rewards[step] / np.sqrt(return_rms.var + 1e-8), -10, 10)
-    return torch.tensor(scaled_rewards, device=rewards.device), discounted_return
-
-
 # Reward ensemble (Sec. 2.2.3, App. A.1)
 class EnsembleLinear(nn.Module):
     """K independent linear layers applied in one batched matmul, so the whole ensemble trains in one pass."""
@@ -529,6 +512,23 @@ def oracle_teacher(queries: Segments, pool: SegmentPool):
 
 
 # PPO (CleanRL's ppo_continuous_action.py)
+def normalize_obs(raw_obs: np.ndarray, obs_rms: RunningMeanStd) -> np.ndarray:
+    """CleanRL's NormalizeObservation and clip, outside the env: the reward model gets the raw observations."""
+    return np.clip((raw_obs - obs_rms.mean) / np.sqrt(obs_rms.var + 1e-8), -10, 10)
+
+
+def scale_rewards(rewards, terminations, return_rms: RunningMeanStd, discounted_return: np.ndarray, gamma: float):
+    """CleanRL's NormalizeReward and clip, outside the env, on a rollout's rewards (T, E), so that both reward sources
+    meet the same PPO with its tuned defaults; returns them scaled, and the discounted return carried on."""
+    step_rewards, step_terminations = rewards.cpu().numpy(), terminations.cpu().numpy()
+    scaled_rewards = np.zeros_like(step_rewards)
+    for step in range(len(step_rewards)):
+        discounted_return = discounted_return * gamma * (1 - step_terminations[step]) + step_rewards[step]
+        return_rms.update(discounted_return)
+        scaled_rewards[step] = np.clip(step_rewards[step] / np.sqrt(return_rms.var + 1e-8), -10, 10)
+    return torch.tensor(scaled_rewards, device=rewards.device), discounted_return
+
+
 def layer_init(layer, std=2**0.5, bias_const=0.0):
     torch.nn.init.orthogonal_(layer.weight, std)
     torch.nn.init.constant_(layer.bias, bias_const)
@@ -624,12 +624,12 @@ if __name__ == "__main__":
     torch.backends.cudnn.deterministic = args.torch_deterministic
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
-    # env setup: with preferences the env pays the oracle's reward, which only the teacher sees. SAME_STEP autoreset
+    # env setup: learning the reward, the env pays the oracle's reward, which only the teacher sees. SAME_STEP autoreset
     # keeps every stored step a real transition (gymnasium 1.x defaults to NEXT_STEP).
-    preferences = args.reward_source == "pref"
+    learn_reward = args.reward_source == "pref"  # PPO on r̂; else on the env's reward
     envs = gym.vector.SyncVectorEnv(
         [
-            make_env(args.env_id, i, args.capture_video, run_name, args.fixed_horizon, preferences)
+            make_env(args.env_id, i, args.capture_video, run_name, args.fixed_horizon, learn_reward)
             for i in range(args.num_envs)
         ],
         autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
@@ -642,8 +642,9 @@ if __name__ == "__main__":
 
     agent = Agent(envs).to(device)
     optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
-    num_asked, human = 0, None  # queries put to the teacher (skipped ones count, as in B-Pref); a human's page
-    if preferences:
+    num_asked = 0  # queries put to the teacher (skipped ones count, as in B-Pref)
+    human = None  # the labeling page of --teacher human
+    if learn_reward:
         reward_ensemble = RewardEnsemble(obs_dim, act_dim, args.ensemble_size, args.reward_dropout).to(device)
         reward_optimizer = optim.Adam(reward_ensemble.parameters(), lr=args.reward_learning_rate)
         l2_coef = torch.full((args.ensemble_size,), args.reward_l2, device=device)
@@ -675,7 +676,7 @@ if __name__ == "__main__":
     raw_obs = torch.zeros((args.num_steps, args.num_envs, obs_dim)).to(device)  # what the reward model sees
     actions = torch.zeros((args.num_steps, args.num_envs, act_dim)).to(device)
     logprobs = torch.zeros((args.num_steps, args.num_envs)).to(device)
-    rewards = torch.zeros((args.num_steps, args.num_envs)).to(device)  # the env's; with preferences the oracle's
+    rewards = torch.zeros((args.num_steps, args.num_envs)).to(device)  # the env's; learning the reward, the oracle's
     dones = torch.zeros((args.num_steps, args.num_envs)).to(device)
     values = torch.zeros((args.num_steps, args.num_envs)).to(device)
     terminations = torch.zeros((args.num_steps, args.num_envs)).to(device)
@@ -690,7 +691,7 @@ if __name__ == "__main__":
         """What a checkpoint saves and --resume restores, besides the iteration (the labels are on disk already)."""
         state = dict(agent=agent, optimizer=optimizer, global_step=global_step, num_asked=num_asked)
         state.update(obs_rms=obs_rms, return_rms=return_rms, discounted=discounted_return)
-        if preferences:  # the bootstrap counts too: redrawn, a member would validate on pairs it trained on
+        if learn_reward:  # the bootstrap counts too: redrawn, a member would validate on pairs it trained on
             state.update(reward_ensemble=reward_ensemble, reward_optimizer=reward_optimizer)
             state.update(l2_coef=l2_coef, bootstrap_counts=D.counts)
         return state
@@ -702,7 +703,7 @@ if __name__ == "__main__":
         start_iteration, global_step = checkpoint["iteration"], checkpoint["global_step"]
         obs_rms, return_rms = checkpoint["obs_rms"], checkpoint["return_rms"]
         discounted_return, num_asked = checkpoint["discounted"], max(checkpoint.get("num_asked", 0), num_asked)
-        print(f"resumed {run_dir} at global_step={global_step}" + (f" with {len(D)} labels" if preferences else ""))
+        print(f"resumed {run_dir} at global_step={global_step}" + (f" with {len(D)} labels" if learn_reward else ""))
     start_time, start_step = time.time(), global_step
     next_raw_obs, _ = envs.reset(seed=args.seed + start_iteration)
     envs.action_space.seed(args.seed + start_iteration)
@@ -744,7 +745,7 @@ if __name__ == "__main__":
             next_done = torch.tensor(np.logical_or(terminated, truncated), dtype=torch.float32, device=device)
             rewards[step] = torch.tensor(reward, device=device)
             terminations[step] = torch.tensor(terminated, dtype=torch.float32, device=device)
-            episode_ends[step] = next_done
+            episode_ends[step] = next_done  # what dones[step + 1] will hold, kept with this rollout for its pool
             if args.bootstrap_truncation:
                 cut_off_values[step] = truncation_values(agent, infos, terminated, truncated, obs_rms, device)
             final_info = infos.get("final_info", {})
@@ -817,14 +818,14 @@ if __name__ == "__main__":
 
     # Initial labels (App. A.1): a quarter of the budget on the random policy's segments (or a dataset's), and epochs
     # over them before RL starts; RL waits for a human's answers
-    if preferences and start_iteration < max(args.num_random_iterations, 1):
+    if learn_reward and start_iteration < max(args.num_random_iterations, 1):
         reward_ensemble.fit_input_scale(*initial_pool.steps())
         num_asked += ask_labels(initial, initial_pool)
         if human is not None:
-            num_asked += human_teacher.wait_for_labels(human, D, initial, lambda: ask_labels(initial, pool))
-        epoch = math.ceil(len(D) / args.reward_batch_size)  # minibatches
+            num_asked += human_teacher.wait_for_labels(human, D, initial, lambda: ask_labels(initial, initial_pool))
+        minibatches_per_epoch = math.ceil(len(D) / args.reward_batch_size)
         for _ in range(args.pretrain_epochs if len(D) else 0):  # a skipping teacher may have left D empty
-            l2_coef, train_loss, val_loss, val_accuracy = fit_reward(D, l2_coef, epoch)
+            l2_coef, train_loss, val_loss, val_accuracy = fit_reward(D, l2_coef, minibatches_per_epoch)
         log_reward_model()
         print(
             f"reward pre-training: {args.pretrain_epochs} epochs over {len(D)} labels, held-out accuracy "
@@ -844,7 +845,7 @@ if __name__ == "__main__":
             optimizer.param_groups[0]["lr"] = lrnow
         executed_actions = rollout(policy_learns=True)
 
-        if preferences:
+        if learn_reward:
             pool.add(raw_obs, executed_actions, rewards, sim_states, episode_ends, terminations)
             # ask the queries the schedule wants by this RL step (App. A.1) and add the answers to D (Sec. 2.2.1)
             wanted = schedule(rl_iteration * args.batch_size)
@@ -857,7 +858,7 @@ if __name__ == "__main__":
             log_reward_model(r_hat)
 
         # Scale rewards by the running std of the discounted return, as CleanRL's NormalizeReward does
-        paid = r_hat if preferences else rewards
+        paid = r_hat if learn_reward else rewards
         scaled_rewards, discounted_return = scale_rewards(paid, terminations, return_rms, discounted_return, args.gamma)
         # a time limit's step earns the discounted value of the state it cut off, as if the episode went on
         scaled_rewards = scaled_rewards + args.gamma * cut_off_values
@@ -953,13 +954,13 @@ if __name__ == "__main__":
         writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
         writer.add_scalar("losses/explained_variance", explained_var, global_step)
         sps = int((global_step - start_step) / (time.time() - start_time))
-        labels = f", labels={len(D)} (wanted now {wanted}, budget {args.num_labels}), " if preferences else ""
-        labels += f"reward_val_accuracy={val_accuracy.mean().item():.3f}" if preferences else ""
+        labels = f", labels={len(D)} (wanted now {wanted}, budget {args.num_labels}), " if learn_reward else ""
+        labels += f"reward_val_accuracy={val_accuracy.mean().item():.3f}" if learn_reward else ""
         print(f"global_step={global_step}, SPS={sps}{labels}")
         writer.add_scalar("charts/SPS", sps, global_step)
 
     summary = f"done: {global_step} steps in {(time.time() - start_time) / 60:.0f} min"
-    if preferences:
+    if learn_reward:
         summary += f"; {len(D)} labels of the budget's {args.num_labels} ({num_asked} asked), in {db_path}"
     if args.eval_episodes > 0:
         from prefrl_utils.evals import evaluate_agent
@@ -971,7 +972,7 @@ if __name__ == "__main__":
     if args.save_model:
         from prefrl_utils.checkpoint import save_model
 
-        reward_model = dict(reward_ensemble=reward_ensemble, bootstrap_counts=D.counts) if preferences else {}
+        reward_model = dict(reward_ensemble=reward_ensemble, bootstrap_counts=D.counts) if learn_reward else {}
         summary += f"; model in {save_model(run_dir, args, agent, obs_rms, **reward_model)}"
     print(summary)
     if human is not None:
