@@ -817,8 +817,8 @@ if __name__ == "__main__":
         )
 
     # Initial labels (App. A.1): a quarter of the budget on the random policy's segments (or a dataset's), and epochs
-    # over them before RL starts; RL waits for a human's answers
-    if learn_reward and start_iteration < max(args.num_random_iterations, 1):
+    # over them before RL starts; RL waits for a human's answers. Not again in a run resumed after RL started
+    if learn_reward and (not args.resume or start_iteration < args.num_random_iterations):
         reward_ensemble.fit_input_scale(*initial_pool.steps())
         num_asked += ask_labels(initial, initial_pool)
         if human is not None:

@@ -346,6 +346,19 @@ def test_resume_keeps_each_members_held_out_pairs(run_script, tmp_path):
     assert torch.equal(after[:labels_then], before[:labels_then])
 
 
+def test_a_resumed_offline_run_does_not_pre_train_again(run_script, tmp_path):
+    """With --offline-dataset RL starts at once, so the first checkpoint (iteration 0) is written after pre-training:
+    a run stopped in its first RL iteration must not fit its initial labels for another --pretrain-epochs."""
+    path = make_dataset(run_script, tmp_path)
+    flags = [*tiny(total_timesteps=512), "--num-labels", "12", "--offline-dataset", path.name]
+    first = run_script("prefppo_continuous.py", *flags, "--exp-name", "offline")
+    assert "reward pre-training" in first.stdout
+    (run_dir,) = (tmp_path / "runs").glob("*offline*")
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=False)["iteration"] == 0  # as if stopped in iteration 1
+    resumed = run_script("prefppo_continuous.py", "--resume", f"runs/{run_dir.name}")
+    assert "reward pre-training" not in resumed.stdout
+
+
 def test_the_human_page_is_called_as_the_oracle_is_and_answers_none_until_the_page_does():
     """`human_teacher.page_teacher`: each picked query goes on the page with its clips' source and what is stored with
     its answer (both segments, their true returns); nothing is answered now, so ask_labels adds nothing to D."""
