@@ -147,12 +147,12 @@ def test_network_shapes():
     assert action.shape == logprob.shape == entropy.shape == (2,) and value.shape == (2, 1)
 
 
-def test_rmsprop_moves_a_weight_of_tiny_gradient_as_baselines_tf_rmsprop_does_not_at_full_speed():
-    # baselines' TF RMSProp: step = lr g / sqrt(v + 1e-5). torch's with eps=1e-5, step = lr g / (sqrt(v) + 1e-5), moved
-    # a weight whose gradient is 1e-6 by lr / 11 an update: at the speed of one with a real gradient
+def test_rmsprop_eps_of_sqrt_1e5_moves_a_weight_of_tiny_gradient_as_baselines_tf_rmsprop_does():
+    # baselines' TF RMSProp: step = lr g / sqrt(v + 1e-5). torch's with eps=1e-5 (the default), step = lr g / (sqrt(v) +
+    # 1e-5), moves a weight whose gradient is 1e-6 by lr / 11 an update; --rmsprop-eps 1e-5**0.5 is TF's floor
     args = Args()
     weight = torch.nn.Parameter(torch.zeros(1))
-    optimizer = torch.optim.RMSprop([weight], lr=args.learning_rate, alpha=args.rmsprop_alpha, eps=args.rmsprop_eps)
+    optimizer = torch.optim.RMSprop([weight], lr=args.learning_rate, alpha=args.rmsprop_alpha, eps=1e-5**0.5)
     v = 0.0
     tf_weight = 0.0
     for _ in range(100):
@@ -162,6 +162,14 @@ def test_rmsprop_moves_a_weight_of_tiny_gradient_as_baselines_tf_rmsprop_does_no
         tf_weight -= args.learning_rate * 1e-6 / np.sqrt(v + 1e-5)
     assert abs(weight.item()) < 2 * abs(tf_weight)  # with eps=1e-5: 300x as far
     assert abs(weight.item()) < 1e-3 * 100 * args.learning_rate
+    default = torch.nn.Parameter(torch.zeros(1))
+    optimizer = torch.optim.RMSprop([default], lr=args.learning_rate, alpha=args.rmsprop_alpha, eps=args.rmsprop_eps)
+    for _ in range(100):
+        default.grad = torch.full((1,), 1e-6)
+        optimizer.step()
+    assert abs(default.item()) > 100 * abs(
+        tf_weight
+    )  # the default: torch's eps, the speed that learns Pong in 10M frames
 
 
 def test_a2c_reward_is_one_affine_map_of_the_members_fitted_on_other_steps_with_the_reward_std():
