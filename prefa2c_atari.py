@@ -2,6 +2,7 @@
 # preferences", NeurIPS 2017 (arXiv:1706.03741), App. A.2. The policy is CleanRL's ppo_atari.py Agent (the Nature
 # CNN), trained by synchronous A2C with OpenAI baselines' settings, as in the paper. Mirrors prefppo_continuous.py; the
 # optional machinery (human teacher, B-Pref teachers, the diverse picker, checkpoints) lives in prefrl_utils/.
+import copy
 import math
 import os
 import random
@@ -462,11 +463,13 @@ class RewardFitter:
             self.D.counts[slots] = saved[start - first_saved : stop - first_saved].to(self.D.counts)
 
     def publish(self) -> dict:
-        """A new version of the ensemble for A2C: the fitter's state, and its pace since the previous version."""
+        """A new version of the ensemble for A2C: a copy of the fitter's state (the live one trains on, and a checkpoint
+        must hold one moment's weights and counters), and its pace since the previous version."""
         now, self.version = time.time(), self.version + 1
         pairs_per_second = (self.pairs_trained - self.published_pairs) / max(now - self.published_time, 1e-9)
         self.published_time, self.published_pairs = now, self.pairs_trained
-        return {"version": self.version, "pairs_per_second": pairs_per_second, "fitter": self.state_dict()}
+        state = copy.deepcopy(self.state_dict())
+        return {"version": self.version, "pairs_per_second": pairs_per_second, "fitter": state}
 
 
 def pretrain_reward(fitter: RewardFitter, epochs: int):

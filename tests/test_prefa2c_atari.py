@@ -347,6 +347,24 @@ def test_schedule_and_the_kept_labels(tmp_path):
     assert resumed.true_returns[resumed.oldest_first(), 0].tolist() == list(range(300, 3300))
 
 
+def test_a_published_version_stays_as_it_was_while_the_fitter_trains_on(tmp_path):
+    """`RewardFitter.publish`: what A2C takes up and a checkpoint saves is the fitter as it was then. Sharing storage
+    with the live ensemble and Adam, a synchronous run's checkpoint held later weights beside earlier counters."""
+    torch.manual_seed(0)
+    db = Preferences(3000, 1, 3, preference_store(str(tmp_path / "preferences.sqlite"), 1, "pong"))
+    frames = torch.randint(0, 255, (16, 2, 4, 84, 84), dtype=torch.uint8)
+    db.add(frames, torch.zeros(16, 2, 1, dtype=torch.uint8), torch.ones(16), torch.zeros(16, 2))
+    fitter = RewardFitter(db, Args(reward_batch_size=8, reward_learning_rate=1e-2), "cpu")
+    fitter.train_minibatch()
+    published = fitter.publish()["fitter"]
+    weights = {name: value.clone() for name, value in published["reward_ensemble"].items()}
+    minibatches = published["minibatches"]
+    fitter.train_minibatch()
+    assert fitter.minibatches == minibatches + 1
+    assert all(torch.equal(published["reward_ensemble"][name], value) for name, value in weights.items())
+    assert not all(torch.equal(fitter.reward_ensemble.state_dict()[name], value) for name, value in weights.items())
+
+
 def test_reward_fitter_visits_each_label_once_an_epoch_and_steers_l2_by_the_held_out_loss(tmp_path):
     torch.manual_seed(0)
     db = Preferences(3000, 1, 3, preference_store(str(tmp_path / "preferences.sqlite"), 1, "pong"))
