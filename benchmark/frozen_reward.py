@@ -27,9 +27,9 @@ import torch
 SCRIPT = Path(__file__).resolve().parents[1] / "prefppo_continuous.py"
 RELABEL = "r_hat = learned_rewards(reward_ensemble, D, raw_obs, executed_actions)\n"
 # what --random-phase-only takes out: ASK, the teacher, and with it every label and reward-model update; and in ENVS
-# the `preferences` that makes the env pay the oracle's reward instead of its own
+# the `learn_reward` that makes the env pay the oracle's reward instead of its own
 ASK = "candidates = from_pool.sample_pairs(num_new * args.candidate_multiplier)"
-ENVS = "make_env(args.env_id, i, args.capture_video, run_name, args.fixed_horizon, preferences)"
+ENVS = "make_env(args.env_id, i, args.capture_video, run_name, args.fixed_horizon, learn_reward)"
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(add_help=False, usage=argparse.SUPPRESS)  # errors in one line; --help is prefppo's
@@ -59,7 +59,7 @@ if __name__ == "__main__":
     indent = source[: source.index(RELABEL)].rsplit("\n", 1)[1]
     if options.random_phase_only:
         source = source.replace(ASK, "return 0  # the diagnostic: no teacher, no query asked")
-        source = source.replace(ENVS, ENVS.replace("preferences)", "False)"))  # the env's own reward, not the oracle's
+        source = source.replace(ENVS, ENVS.replace("learn_reward)", "False)"))  # the env's own reward, not the oracle's
     paid_line = "frozen_reward(raw_obs, executed_actions)" if options.checkpoint else "rewards.clone()"
     if options.oracle and options.renormalize:  # what the live r̂ gets on a task that never ends, of a perfect reward
         paid_line = "(rewards - rewards.mean()) / rewards.std()"

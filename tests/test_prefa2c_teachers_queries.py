@@ -95,9 +95,11 @@ def test_ablations_teachers_and_diverse_queries_run(run_script, tmp_path):
     assert logged["reward/queries"][-1] == 10 and logged["reward/labels"][-1] == 10  # a mistaken label is a label
     # B-Pref's skip threshold scales with the pool's score per step, not with the oracle's end penalty, which made it
     # negative wherever a game had ended (a threshold <= 0 skips nothing): 9 of 10 labelled then. Random Qbert scores
-    # often and its games end within 2,000 steps; the pool holds them all
+    # often and its games end within 2,000 steps; the pool holds them all. Random picks: which pairs the disagreement
+    # picker takes from an untrained ensemble varies with the CPU's rounding (8 of 10 labelled on CI's, 6 here)
     qbert = ["--env-id", "QbertNoFrameskip-v4", "--pool-size", "2000", "--num-labels", "10", "--initial-labels", "4"]
-    run_script("prefa2c_atari.py", *TINY, *qbert, "--teacher", "skip", "--teacher-skip", "0.5", "--exp-name", "skip")
+    skip = ["--teacher", "skip", "--teacher-skip", "0.5", "--query-selection", "random"]
+    run_script("prefa2c_atari.py", *TINY, *qbert, *skip, "--exp-name", "skip")
     logged = scalars(next((tmp_path / "runs").glob("*__skip__*")))  # "*skip*" also finds any "NoFrameskip" run
     assert logged["reward/queries"][-1] == 10 and 0 < logged["reward/labels"][-1] <= 7
 
