@@ -19,6 +19,7 @@ from torch import nn, optim
 from torch.distributions.normal import Normal
 from torch.utils.tensorboard import SummaryWriter
 
+from prefrl_utils import fail
 from prefrl_utils.checkpoint import run_folder, save_checkpoint
 from prefrl_utils.checks import FLAG_RANGES, check_args, check_env, check_ranges
 from prefrl_utils.options import OptionalArgs, uses_bpref
@@ -660,7 +661,10 @@ if __name__ == "__main__":
         # every label on disk before it counts: a killed run keeps them all; a resumed run has --preferences' already
         store = mujoco_preference_store(db_path, L, obs_dim, act_dim, None if args.resume else args.preferences)
         D = Preferences(L, obs_dim, act_dim, args.ensemble_size)
-        num_asked = store.sync(D)
+        try:
+            num_asked = store.sync(D)
+        except ValueError as e:
+            fail(f"{args.resume or args.preferences} holds damaged labels: {e}")
         pool = SegmentPool(args.pool_rollouts, L)
         initial_pool = pool  # where the initial labels are asked: the random policy's rollouts, or a dataset's
         if dataset is not None:

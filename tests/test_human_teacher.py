@@ -247,7 +247,15 @@ def test_kill_9_while_labeling_then_resume_keeps_every_label_and_continues(tmp_p
 
 @pytest.mark.parametrize(
     "problem",
-    ["not a database", "other env", "resume and preferences", "no checkpoint", "other script's run", "port in use"],
+    [
+        "not a database",
+        "other env",
+        "corrupt label",
+        "resume and preferences",
+        "no checkpoint",
+        "other script's run",
+        "port in use",
+    ],
 )
 def test_bad_label_files_resume_and_port_give_one_line_errors(run_script, tmp_path, problem):
     bad = tmp_path / "bad.sqlite"
@@ -260,6 +268,11 @@ def test_bad_label_files_resume_and_port_give_one_line_errors(run_script, tmp_pa
     elif problem == "other env":
         mujoco_preference_store(str(bad), SEGMENT, OBS_DIM, ACT_DIM)  # HalfCheetah-v5's segments, for a Hopper-v5 run
         args, message = ["--preferences", str(bad)], "holds segments of"
+    elif problem == "corrupt label":
+        store = mujoco_preference_store(str(bad), 60, 11, 3)  # Hopper-v5's segments, one step short in the label
+        one_short = dict(obs=np.zeros((1, 2, 59, 11)), actions=np.zeros((1, 2, 60, 3)), true_returns=np.zeros((1, 2)))
+        store.persist("human", [1.0], **one_short)
+        args, message = ["--preferences", str(bad)], "holds damaged labels: label 1 of"
     elif problem == "resume and preferences":
         args, message = ["--resume", "runs/x", "--preferences", str(bad)], "give one of them"
     elif problem == "other script's run":
