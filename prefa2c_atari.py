@@ -761,10 +761,10 @@ if __name__ == "__main__":
     # ALGO Logic: Storage setup
     obs = torch.zeros((args.num_steps, args.num_envs) + obs_shape, dtype=torch.uint8).to(device)
     actions = torch.zeros((args.num_steps, args.num_envs), dtype=torch.long).to(device)
-    true_rewards = torch.zeros((args.num_steps, args.num_envs)).to(device)  # the game's score
+    rewards = torch.zeros((args.num_steps, args.num_envs)).to(device)  # the game's score
     dones = torch.zeros((args.num_steps, args.num_envs)).to(device)
-    episode_ends = torch.zeros((args.num_steps, args.num_envs)).to(device)
     values = torch.zeros((args.num_steps, args.num_envs)).to(device)
+    episode_ends = torch.zeros((args.num_steps, args.num_envs)).to(device)
     learned_return = np.zeros(args.num_envs)
 
     def run_state():
@@ -797,10 +797,14 @@ if __name__ == "__main__":
     envs.action_space.seed(seed)
     next_done = torch.zeros(args.num_envs).to(device)
     rl_total_steps = (args.num_iterations - args.num_random_iterations) * args.batch_size
-    budget = dict(num_labels=args.num_labels, initial_labels=args.initial_labels)
-    schedule = partial(
-        labels_wanted, rl_total_frames=FRAME_SKIP * rl_total_steps, horizon=args.label_schedule_horizon, **budget
-    )
+
+    def schedule(rl_step: int) -> int:
+        """The labels the schedule wants by RL step `rl_step`, counted in frames as App. A.2 counts them."""
+        budget = dict(num_labels=args.num_labels, initial_labels=args.initial_labels)
+        rl_frames, rl_total_frames = FRAME_SKIP * rl_step, FRAME_SKIP * rl_total_steps
+        return labels_wanted(rl_frames, rl_total_frames, horizon=args.label_schedule_horizon, **budget)
+
+    initial = schedule(0)  # the labels asked before RL
     wanted = D.num_added if learn_reward else 0  # labels the schedule wants by now, until the first rollout says
 
     def save_progress(iteration: int):
@@ -829,7 +833,7 @@ if __name__ == "__main__":
             next_obs = torch.tensor(next_obs, device=device)
             # always 0 in preference mode: ContinuousEpisode hides every end, and life losses never are one
             next_done = torch.tensor(np.logical_or(terminated, truncated), dtype=torch.float32, device=device)
-            true_rewards[step] = torch.tensor(reward, device=device)
+            rewards[step] = torch.tensor(reward, device=device)
             final_info = infos.get("final_info", infos)  # SAME_STEP autoreset moves a finished game's info here
             ended = final_info.get("_episode", np.zeros(args.num_envs, dtype=bool))
             episode_ends[step] = torch.tensor(ended, dtype=torch.float32, device=device)
@@ -844,7 +848,7 @@ if __name__ == "__main__":
         Sec. 2.2.1); returns how many were asked. A human gets a few at a time, and answers while RL goes on (Sec.
         2.1). The teacher judges by the oracle's rewards, game ends penalised."""
         D.sync()  # the human's answers, which the page's thread committed since
-        num_new = wanted - num_asked if human is None else human_teacher.num_new(human, wanted, D.store)
+        num_new = wanted - num_asked if human is None else human_teacher.num_new(human, wanted, store)
         if num_new <= 0:
             return 0
         # the pairs the ensemble disputes most, of --candidate-multiplier times as many drawn (Sec. 2.2.4)
@@ -893,8 +897,26 @@ if __name__ == "__main__":
             writer.add_scalar(f"reward/{name}", value, global_step)
 
     def log_labels():
+        """The labels and queries so far, logged when they change (a version's fit statistics: `take_up`)."""
         writer.add_scalar("reward/labels", D.num_added, global_step)
         writer.add_scalar("reward/queries", num_asked, global_step)
+
+    def log_reward_model(r_hat, log_now: bool):
+        """A rollout's r̂: the return under r̂ of each game that ended and, every --log-interval rollouts, r̂'s
+        correlation with the game's score over the rollouts since."""
+        global learned_return, logged_rewards
+        logged_rewards.append(torch.stack([r_hat.flatten(), rewards.flatten()]))  # learned, true
+        if log_now:
+            learned_and_true = torch.cat(logged_rewards, 1)
+            if learned_and_true[1].std() > 0:  # undefined while the score stands still
+                correlation = torch.corrcoef(learned_and_true)[0, 1].item()
+                writer.add_scalar("reward/true_reward_correlation", correlation, global_step)
+                logged_rewards = []
+        for step, step_rewards in enumerate(r_hat.cpu().numpy()):
+            learned_return += step_rewards
+            for i in np.flatnonzero(episode_ends[step].cpu().numpy()):
+                writer.add_scalar("charts/learned_return", learned_return[i], global_step)
+                learned_return[i] = 0.0
 
     # Random-policy phase (App. A.2): rollouts of the initial policy fill the pool the first labels are cut from
     for iteration in range(start_iteration + 1, args.num_random_iterations + 1):
@@ -902,18 +924,18 @@ if __name__ == "__main__":
             save_progress(0)
         rollout(policy_learns=False)
         _, member_rewards = learned_rewards(reward_ensemble, obs, args.reward_std)  # for the disagreement picker
-        pool.add(obs, actions, true_rewards, episode_ends, member_rewards)
+        pool.add(obs, actions, rewards, episode_ends, member_rewards)
         if iteration % args.log_interval == 0 or iteration == args.num_random_iterations:
             sps = int((global_step - start_step) / (time.time() - start_time))
             print(
                 f"global_step={global_step}, random-policy phase: rollout {iteration} of {args.num_random_iterations}, "
-                f"for the first {args.initial_labels} labels, SPS={sps}"
+                f"for the first {initial} labels, SPS={sps}"
             )
 
     # Initial labels (App. A.2): asked on the random policy's segments, and epochs over them before RL starts; RL waits
     # for a human's answers
     if learn_reward and start_iteration < args.num_random_iterations:
-        wanted = schedule(0)
+        wanted = initial
         num_asked += ask_labels(wanted)
         if human is not None:
             num_asked += human_teacher.wait_for_labels(human, store, wanted, lambda: ask_labels(wanted))
@@ -945,12 +967,12 @@ if __name__ == "__main__":
 
         if learn_reward:
             # relabel the rollout with r̂ by the version in use (Sec. 2.2.1); the pool keeps each member's reward too
-            rewards, member_rewards = learned_rewards(reward_ensemble, obs, args.reward_std)
-            pool.add(obs, actions, true_rewards, episode_ends, member_rewards)
+            r_hat, member_rewards = learned_rewards(reward_ensemble, obs, args.reward_std)
+            pool.add(obs, actions, rewards, episode_ends, member_rewards)
             if len(pool.valid_starts()) > 0:  # a resumed run's pool starts empty: it asks once it holds a segment
                 # ask the queries the schedule wants by this RL step (App. A.2) and add the answers to D (Sec. 2.2.1)
                 counts_before = (D.num_added, num_asked)  # a skipping teacher asks without adding a label
-                wanted = schedule(FRAME_SKIP * rl_iteration * args.batch_size)
+                wanted = schedule(rl_iteration * args.batch_size)
                 num_asked += ask_labels(wanted)
                 if (D.num_added, num_asked) != counts_before:
                     log_labels()
@@ -960,26 +982,14 @@ if __name__ == "__main__":
                     take_up(update)
                 if human is not None:
                     human_teacher.update_status(human, D.num_added, wanted, in_use["val_accuracy"])
-            logged_rewards.append(torch.stack([rewards.flatten(), true_rewards.flatten()]))  # learned, true
-            if log_now:
-                learned_and_true = torch.cat(logged_rewards, 1)
-                if learned_and_true[1].std() > 0:  # undefined while the score stands still
-                    correlation = torch.corrcoef(learned_and_true)[0, 1].item()
-                    writer.add_scalar("reward/true_reward_correlation", correlation, global_step)
-                    logged_rewards = []
-            step_rewards = rewards.cpu().numpy()
-            for step, step_ends in enumerate(episode_ends.cpu().numpy()):
-                learned_return += step_rewards[step]
-                for i in np.flatnonzero(step_ends):
-                    writer.add_scalar("charts/learned_return", learned_return[i], global_step)
-                    learned_return[i] = 0.0
-        else:
-            rewards = torch.sign(true_rewards)  # the baseline: clipped score, as Mnih et al. (2015)
+            log_reward_model(r_hat, log_now)
+
+        paid = r_hat if learn_reward else torch.sign(rewards)  # the baseline: the clipped score, as Mnih et al. (2015)
 
         # bootstrap value if not done
         with torch.no_grad():
             next_value = agent.get_value(next_obs).reshape(1, -1)
-            advantages = torch.zeros_like(rewards).to(device)
+            advantages = torch.zeros_like(paid).to(device)
             lastgaelam = 0
             for t in reversed(range(args.num_steps)):
                 if t == args.num_steps - 1:
@@ -988,7 +998,7 @@ if __name__ == "__main__":
                 else:
                     nextnonterminal = 1.0 - dones[t + 1]
                     nextvalues = values[t + 1]
-                delta = rewards[t] + args.gamma * nextvalues * nextnonterminal - values[t]
+                delta = paid[t] + args.gamma * nextvalues * nextnonterminal - values[t]
                 advantages[t] = lastgaelam = delta + args.gamma * args.gae_lambda * nextnonterminal * lastgaelam
             returns = advantages + values
 
@@ -1045,7 +1055,7 @@ if __name__ == "__main__":
         summary += f"; model in {save_model(run_dir, args, agent, **reward_model)}"
     print(summary)
     if human is not None:
-        human.close(f"The run has ended at step {global_step}, {D.num_added} labels of the budget's {args.num_labels}")
+        human.close(f"The run has ended: {global_step} steps, {D.num_added} labels of the budget's {args.num_labels}")
     if trainer is not None:
         trainer.process.terminate()
     envs.close()

@@ -692,7 +692,7 @@ if __name__ == "__main__":
     recorder = offline.Recorder(args.save_dataset) if args.save_dataset else None
 
     def run_state():
-        """What a checkpoint saves and --resume restores, besides the iteration (the labels are on disk already)."""
+        """What a checkpoint saves and --resume restores, besides the iteration."""
         state = dict(agent=agent, optimizer=optimizer, global_step=global_step, num_asked=num_asked)
         state.update(obs_rms=obs_rms, return_rms=return_rms, discounted=discounted_return)
         if learn_reward:  # the bootstrap counts too: redrawn, a member would validate on pairs it trained on
@@ -720,6 +720,10 @@ if __name__ == "__main__":
         return labels_wanted(rl_step, rl_total_steps, args.num_labels, args.initial_label_fraction, horizon)
 
     initial = wanted = schedule(0)  # the labels asked before RL; those the schedule wants by now
+
+    def save_progress(iteration: int):
+        """What --resume needs, as it is after `iteration` (the labels are on disk already)."""
+        save_checkpoint(f"{run_dir}/checkpoint.pt", args=vars(args), iteration=iteration, **run_state())
 
     def rollout(policy_learns: bool):
         """CleanRL's rollout; returns the actions the env executed. The random policy's states stay out of the
@@ -811,7 +815,7 @@ if __name__ == "__main__":
 
     # Random-policy phase (App. A.1): rollouts of the initial policy fill the pool the first labels are cut from
     for iteration in range(start_iteration + 1, args.num_random_iterations + 1):
-        save_checkpoint(f"{run_dir}/checkpoint.pt", args=vars(args), iteration=iteration - 1, **run_state())
+        save_progress(iteration - 1)
         executed_actions = rollout(policy_learns=False)
         pool.add(raw_obs, executed_actions, rewards, sim_states, episode_ends, terminations)
         sps = int((global_step - start_step) / (time.time() - start_time))
@@ -840,8 +844,8 @@ if __name__ == "__main__":
 
     # RL: PPO on r̂, while the teacher is asked and r̂ refitted (three asynchronous processes in the paper, Sec. 2.1)
     for iteration in range(max(start_iteration, args.num_random_iterations) + 1, args.num_iterations + 1):
-        save_checkpoint(f"{run_dir}/checkpoint.pt", args=vars(args), iteration=iteration - 1, **run_state())
         rl_iteration = iteration - args.num_random_iterations
+        save_progress(iteration - 1)
         # Annealing the rate if instructed to do so.
         if args.anneal_lr:
             frac = 1.0 - (rl_iteration - 1.0) / (args.num_iterations - args.num_random_iterations)
