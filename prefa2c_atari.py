@@ -570,7 +570,7 @@ class SegmentPool:
     def sample_steps(self, num_steps: int):
         """Observations of steps drawn uniformly from the pool, independently: uint8 (num_steps, 4, 84, 84)."""
         starts = self.valid_starts(length=1)
-        segments = self.segments(starts[torch.randint(len(starts), (num_steps,))], length=1)
+        segments = self.cut(starts[torch.randint(len(starts), (num_steps,))], length=1)
         return stack_frames(segments.obs)[:, 0]
 
     def member_returns(self, starts):
@@ -580,7 +580,7 @@ class SegmentPool:
         steps = (step + torch.arange(self.segment_length)) % self.capacity
         return self.member_rewards[steps, env].sum(-2).movedim(-1, 0)
 
-    def segments(self, starts, length=None) -> Segments:
+    def cut(self, starts, length=None) -> Segments:
         """The segments of `length` steps (default: the segment length) at `starts` (..., 2): uint8 frames
         (..., L + 3, 84, 84), actions, true rewards and episode ends (..., L)."""
         step, env = starts[..., :1], starts[..., 1:]
@@ -855,7 +855,7 @@ if __name__ == "__main__":
         candidates = pool.sample_pairs(num_new * args.candidate_multiplier)
         picker = dict(query_selection=args.query_selection, diverse_multiplier=args.diverse_multiplier)
         picked = pick_queries(pool, candidates, num_new, batch_size=args.reward_batch_size, **picker)
-        queries = pool.segments(candidates[picked])
+        queries = pool.cut(candidates[picked])
         queries = queries._replace(rewards=oracle_rewards(queries.rewards, queries.episode_ends, end_penalty))
         mu, answered = label_queries(queries, pool)
         if answered.any():

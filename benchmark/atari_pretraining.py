@@ -72,7 +72,7 @@ if __name__ == "__main__":
     total_pairs = options.labels + options.fresh_pairs
     pool = SegmentPool(4 * total_pairs * args.segment_length, args.num_envs, args.segment_length, 1)
     random_play(args.env_id, args.num_envs, pool.capacity, pool, options.seed)
-    frames, actions, rewards, ends = pool.segments(pool.sample_pairs(total_pairs))
+    frames, actions, rewards, ends = pool.cut(pool.sample_pairs(total_pairs))
     returns = oracle_rewards(rewards, ends, penalty).sum(-1)
     mu = oracle_label(returns)
     Path(options.db).unlink(missing_ok=True)

@@ -39,7 +39,7 @@ def pick_diverse_frames(variance, pool, candidates, num_queries, diverse_multipl
     starts a batch at a time, to bound the memory."""
     disputed = most_disputed(variance, diverse_multiplier * num_queries)
     batches = candidates[disputed].split(batch_size)
-    features = torch.cat([frame_pair_features(pool.segments(batch).obs) for batch in batches])
+    features = torch.cat([frame_pair_features(pool.cut(batch).obs) for batch in batches])
     return disputed[k_center_greedy(features, num_queries, features[:0])]
 
 

@@ -250,7 +250,7 @@ def test_pool_rebuilds_the_stacks_never_crosses_a_game_end_and_keeps_its_memory_
     assert ends[-pool.capacity :].sum() >= 1  # the kept steps hold a game end
 
     starts = pool.sample_pairs(300).view(-1, 2)
-    frames, seg_actions, _, seg_ends = pool.segments(starts)
+    frames, seg_actions, _, seg_ends = pool.cut(starts)
     assert (starts[:, 0] >= len(stacks) - pool.capacity).all()
     assert not seg_ends[:, :-1].any()  # a game may end on a segment's last step only
     rebuilt = stack_frames(frames)
@@ -476,7 +476,7 @@ def test_oracle_penalises_game_ends_except_in_pong(game, penalised):
         )
     end = pool.episode_ends[:, 0].nonzero().item()
     starts = torch.tensor([[[end - length + 1, 0], [end - 2 * length, 0]]])  # ends with the game, and one before
-    _, _, seg_rewards, seg_ends = pool.segments(starts)
+    _, _, seg_rewards, seg_ends = pool.cut(starts)
     returns = oracle_rewards(seg_rewards, seg_ends, penalty).sum(-1)
     assert returns.tolist() == [[seg_rewards[0, 0].sum().item() - penalty, seg_rewards[0, 1].sum().item()]]
     if penalised:  # a game over is worse than anything a random player scores in the other clip
@@ -598,12 +598,12 @@ def fresh_pair_accuracy(reward_ensembles, num_pairs=1000, segment_length=10, see
     load_benchmark("atari_pretraining").random_play("PongNoFrameskip-v4", 2, pool.capacity, pool, seed)
     torch.manual_seed(seed)
     pairs = pool.sample_pairs(num_pairs)
-    _, _, rewards, ends = pool.segments(pairs)
+    _, _, rewards, ends = pool.cut(pairs)
     mu = oracle_label(oracle_rewards(rewards, ends, oracle_end_penalty("PongNoFrameskip-v4", None)).sum(-1))
     decided = mu != 0.5
     every_step = pool.valid_starts(length=1)
     step, env = every_step.unbind(-1)
-    stacks = stack_frames(pool.segments(every_step, length=1)[0])[:, 0]
+    stacks = stack_frames(pool.cut(every_step, length=1)[0])[:, 0]
     accuracies = []
     for reward_ensemble in reward_ensembles:
         reward_ensemble.eval()
