@@ -721,12 +721,15 @@ if __name__ == "__main__":
             num_asked = D.sync()
         except ValueError as e:
             fail(f"{args.resume or args.preferences} holds damaged labels: {e}")
-        if args.teacher == "human":
-            from prefrl_utils import human_teacher
+        label_queries = oracle_teacher
+        if args.teacher != "oracle" or uses_bpref(args):  # B-Pref's simulated teachers, or a human's page
+            from prefrl_utils import human_teacher, teachers
             from prefrl_utils.render import frames_clip
 
             clip = partial(frames_clip, frame_stack=FRAME_STACK, frame_skip=FRAME_SKIP)
-            human = human_teacher.start(args, store, lambda: clip)
+            label_queries, human = teachers.chosen_teacher(
+                args, store, clips=lambda queries: queries.obs, make_renderer=lambda: clip
+            )
 
     # env setup: one endless episode per env for preference learning (App. A), the standard env for the baseline.
     # SAME_STEP autoreset keeps every stored step a real transition (gymnasium 1.x defaults to NEXT_STEP).
@@ -748,13 +751,6 @@ if __name__ == "__main__":
         in_use = dict(version=0, trainer_pairs_per_second=math.nan, val_accuracy=math.nan)  # that version's statistics
         pool = SegmentPool(args.pool_size, args.num_envs, L, args.ensemble_size)
         end_penalty = oracle_end_penalty(args.env_id, args.episode_end_penalty)
-        label_queries = oracle_teacher
-        if uses_bpref(args):
-            from prefrl_utils.teachers import bpref_teacher
-
-            label_queries = bpref_teacher(args)
-        if human is not None:
-            label_queries = human_teacher.page_teacher(human, clips=lambda queries: queries.obs)
         reward_credit = 0.0  # without --async-reward: pairs the reward model may train on, at reward_pairs_per_step
         logged_rewards = []  # learned and true rewards since the last correlation logged
 

@@ -45,15 +45,16 @@ def bpref_teacher(args):
     return label
 
 
-def chosen_teacher(args, store, clips):
+def chosen_teacher(args, store, clips, make_renderer=None):
     """The teacher of `--teacher` where it is not the paper's oracle, called as the scripts' `oracle_teacher` is, and
     the human's labeling page (None for a simulated teacher): a B-Pref preset, or the human, whose clips are drawn
-    from what `clips(queries)` gives and whose answers go to the preference database `store`."""
+    from what `clips(queries)` gives by what `make_renderer()` makes (`human_teacher.start`) and whose answers go to
+    the preference database `store`."""
     if args.teacher != "human":
         return bpref_teacher(args), None
     from prefrl_utils import human_teacher
 
-    human = human_teacher.start(args, store)
+    human = human_teacher.start(args, store, make_renderer)
     return human_teacher.page_teacher(human, clips), human
 
 
