@@ -1,0 +1,72 @@
+"""RL's pace, side by side: runs two training commands at once (one thread each), stops both after --seconds, and
+prints each one's agent steps per second over its RL progress lines only, the random-policy phase and the reward
+model's pre-training left out (the scripts' own SPS counts from the run's start). The SPS target of issue 22 is the
+ratio of the second to the first on an otherwise idle machine.
+
+    python benchmark/rl_pace.py --seconds 240 \\
+        --first "prefppo_continuous.py --env-id Hopper-v5 --reward-source env --total-timesteps 1000000" \\
+        --second "prefppo_continuous.py --env-id Hopper-v5 --num-labels 1400 --total-timesteps 1000000"
+"""
+
+import argparse
+import os
+import re
+import shlex
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+PROGRESS = re.compile(r"^global_step=(\d+), SPS=")
+
+
+def timed_progress(command: str, seconds: float, paced: list):
+    """Runs `command` (a script of the repo and its flags) in a folder of its own for `seconds`; appends to `paced`
+    (time, step) for each RL progress line."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", MUJOCO_GL="egl", PYTHONUNBUFFERED="1")
+    script, *flags = shlex.split(command)
+    with tempfile.TemporaryDirectory() as folder:
+        proc = subprocess.Popen(
+            [sys.executable, str(REPO / script), "--no-cuda", *flags],
+            cwd=folder,
+            env=env,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        threading.Timer(seconds, proc.kill).start()
+        for line in proc.stdout:
+            match = PROGRESS.match(line)
+            if match and "random-policy phase" not in line:
+                paced.append((time.time(), int(match.group(1))))
+        proc.wait()
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--first", required=True, help="the baseline's command: a script of the repo and its flags")
+    parser.add_argument("--second", required=True, help="the command compared with it")
+    parser.add_argument("--seconds", type=float, default=240.0, help="how long both run, in seconds")
+    parser.add_argument("--skip", type=float, default=20.0, help="seconds of RL left out at its start (warm-up)")
+    options = parser.parse_args()
+    if options.seconds <= options.skip:
+        parser.error(f"--seconds {options.seconds} must exceed --skip {options.skip}")
+    paced = {"first": [], "second": []}
+    threads = []
+    for name, lines in paced.items():
+        threads.append(threading.Thread(target=timed_progress, args=(getattr(options, name), options.seconds, lines)))
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    pace = {}
+    for name, lines in paced.items():
+        kept = [(t, step) for t, step in lines if t >= lines[0][0] + options.skip] if lines else []
+        if len(kept) < 2:
+            sys.exit(f"error: --{name} printed too few RL progress lines in {options.seconds} s; give more --seconds")
+        (t0, step0), (t1, step1) = kept[0], kept[-1]
+        pace[name] = (step1 - step0) / (t1 - t0)
+        print(f"{name}: {pace[name]:.0f} agent steps/s over {step1 - step0} RL steps ({getattr(options, name)})")
+    print(f"ratio, second to first: {pace['second'] / pace['first']:.2f}")
