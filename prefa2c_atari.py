@@ -908,9 +908,9 @@ if __name__ == "__main__":
                 correlation = torch.corrcoef(learned_and_true)[0, 1].item()
                 writer.add_scalar("reward/true_reward_correlation", correlation, global_step)
                 logged_rewards = []
-        for step, step_rewards in enumerate(r_hat.cpu().numpy()):
+        for step_rewards, step_ends in zip(r_hat.cpu().numpy(), episode_ends.cpu().numpy(), strict=True):
             learned_return += step_rewards
-            for i in np.flatnonzero(episode_ends[step].cpu().numpy()):
+            for i in np.flatnonzero(step_ends):
                 writer.add_scalar("charts/learned_return", learned_return[i], global_step)
                 learned_return[i] = 0.0
 
