@@ -382,8 +382,9 @@ def train_reward_ensemble(
             for name, value in zip(names, batch, strict=True):
                 totals[name] += value.sum(1)
     train_loss = totals["loss"] / totals["weight"].clamp_min(1)
-    val_loss = totals["val_loss"] / totals["val_weight"].clamp_min(1)
-    val_accuracy = totals["val_correct"] / totals["val_decided"].clamp_min(1)
+    # NaN for a member that held no pair out yet (as Atari's weighted_mean): a 0 would pull the logged mean down
+    val_loss = totals["val_loss"] / totals["val_weight"]
+    val_accuracy = totals["val_correct"] / totals["val_decided"]
     # App. A's x1.1 per epoch's worth of pairs: a full step after a few minibatches random-walked L2
     factor = 1.1 ** min(1.0, num_updates * batch_size / len(D))
     l2_coef = torch.where(totals["val_weight"] > 0, adapt_l2(l2_coef, train_loss, val_loss, factor, l2_bounds), l2_coef)
@@ -800,16 +801,16 @@ if __name__ == "__main__":
         writer.add_scalar("reward/queries", num_asked, global_step)
         losses = dict(train_loss=train_loss, val_loss=val_loss, val_accuracy=val_accuracy, l2_coef=l2_coef)
         for name, value in losses.items():
-            writer.add_scalar(f"reward/{name}", value.mean().item(), global_step)
+            writer.add_scalar(f"reward/{name}", value.nanmean().item(), global_step)
         if human is not None:
-            human_teacher.update_status(human, len(D), wanted, val_accuracy.mean().item())
+            human_teacher.update_status(human, len(D), wanted, val_accuracy.nanmean().item())
         if r_hat is None:
             return
         correlation = torch.corrcoef(torch.stack([r_hat.flatten(), rewards.flatten()]))[0, 1]
         writer.add_scalar("reward/true_reward_correlation", correlation.item(), global_step)
-        for step, step_rewards in enumerate(r_hat.cpu().numpy()):
+        for step_rewards, step_ends in zip(r_hat.cpu().numpy(), episode_ends.cpu().numpy(), strict=True):
             learned_return += step_rewards
-            for i in np.flatnonzero(episode_ends[step].cpu().numpy()):
+            for i in np.flatnonzero(step_ends):
                 writer.add_scalar("charts/learned_return", learned_return[i], global_step)
                 learned_return[i] = 0.0
 
@@ -837,7 +838,7 @@ if __name__ == "__main__":
         log_reward_model()
         print(
             f"reward pre-training: {args.pretrain_epochs} epochs over {len(D)} labels, held-out accuracy "
-            f"{val_accuracy.mean().item():.3f}; RL starts: {rl_total_steps} steps of PPO on the learned reward, "
+            f"{val_accuracy.nanmean().item():.3f}; RL starts: {rl_total_steps} steps of PPO on the learned reward, "
             f"{args.num_labels - len(D)} more labels asked over them",
             flush=True,
         )
@@ -963,7 +964,7 @@ if __name__ == "__main__":
         writer.add_scalar("losses/explained_variance", explained_var, global_step)
         sps = int((global_step - start_step) / (time.time() - start_time))
         labels = f", labels={len(D)} (wanted now {wanted}, budget {args.num_labels}), " if learn_reward else ""
-        labels += f"reward_val_accuracy={val_accuracy.mean().item():.3f}" if learn_reward else ""
+        labels += f"reward_val_accuracy={val_accuracy.nanmean().item():.3f}" if learn_reward else ""
         print(f"global_step={global_step}, SPS={sps}{labels}")
         writer.add_scalar("charts/SPS", sps, global_step)
 

@@ -125,6 +125,23 @@ def test_l2_takes_a_full_step_only_after_an_epoch_of_pairs():
         )
 
 
+def test_a_member_with_no_held_out_pair_has_no_validation_score():
+    torch.manual_seed(0)
+    db = Preferences(5, 2, 1, 3)
+    obs, actions = torch.randn(64, 2, 5, 2), torch.randn(64, 2, 5, 1)
+    db.add(obs, actions, oracle_label(obs.sum((-1, -2))), obs.sum((-1, -2)))
+    db.counts[:, 0] = 1  # member 0 trains on every pair
+    ensemble = RewardEnsemble(obs_dim=2, act_dim=1, ensemble_size=3, dropout=0.0)
+    optimizer, l2 = torch.optim.Adam(ensemble.parameters(), lr=3e-4), torch.full((3,), 1e-3)
+    new_l2, _, val_loss, val_accuracy = train_reward_ensemble(ensemble, optimizer, db, l2, 4, 64, 0.1, "cpu")
+    # NaN, not 0: the logged mean (nanmean) is then over the members that did hold pairs out
+    assert val_loss[0].isnan() and val_accuracy[0].isnan()
+    assert val_loss[1:].isfinite().all() and val_accuracy[1:].isfinite().all()
+    assert val_accuracy.nanmean() == pytest.approx(val_accuracy[1:].mean().item())
+    assert new_l2[0] == l2[0]  # and its L2 stays, having no validation loss to adapt to
+    assert new_l2[1:].isfinite().all()
+
+
 def test_schedule_starts_at_a_quarter_and_spends_the_budget():
     wanted = [labels_wanted(t, 1_000_000, 1400, 0.25, 2e6) for t in range(0, 1_000_001, 2048)]
     assert wanted[0] == 350
