@@ -287,8 +287,8 @@ def preference_loss(returns, mu, label_noise):
     return -(mu * log_p_first + (1 - mu) * log_p_second)
 
 
-# How far from --reward-l2 adaptive L2 may go. In PrefPPO's Hopper and HalfCheetah runs, healthy members' L2 went from
-# 1e-12 to 0.54 (HalfCheetah's mostly 0.03 to 0.4); members it flattened for good had reached 342 to 3,500.
+# How far from --reward-l2 adaptive L2 may go: wider than MuJoCo's 10x, whose cap is for a few hundred labels on
+# standardised inputs; in the Pong runs L2 stayed at its floor, so the cap is untested here (benchmark/NOTEBOOK.md)
 L2_RANGE = (0.1, 1000.0)
 
 
@@ -726,9 +726,11 @@ if __name__ == "__main__":
             from prefrl_utils import human_teacher, teachers
             from prefrl_utils.render import frames_clip
 
-            clip = partial(frames_clip, frame_stack=FRAME_STACK, frame_skip=FRAME_SKIP)
             label_queries, human = teachers.chosen_teacher(
-                args, store, clips=lambda queries: queries.obs, make_renderer=lambda: clip
+                args,
+                store,
+                clips=lambda queries: queries.obs,
+                make_renderer=lambda: partial(frames_clip, frame_stack=FRAME_STACK, frame_skip=FRAME_SKIP),
             )
 
     # env setup: one endless episode per env for preference learning (App. A), the standard env for the baseline.
