@@ -53,7 +53,8 @@ def random_play(env_id, num_envs, steps_per_env, pool, seed):
         rollout = {"obs": [], "actions": [], "rewards": [], "ends": []}
         for _ in range(5):
             actions = envs.action_space.sample()
-            rollout["obs"].append(obs), rollout["actions"].append(actions)
+            rollout["obs"].append(obs)
+            rollout["actions"].append(actions)
             obs, reward, _, _, infos = envs.step(actions)
             final_info = infos.get("final_info", infos)
             rollout["rewards"].append(reward)

@@ -459,12 +459,12 @@ def plot(args: Args):
     for env_id in sorted({r["env_id"] for r in rows if not is_atari(r["env_id"])}):  # Atari's: atari_curves.py
         fig, axes = plt.subplots(1, 2, figsize=(11, 4))
         for ax, (tag, ylabel) in zip(axes, panels.items(), strict=True):
-            for config in CONFIGS:
+            for number, config in enumerate(CONFIGS):  # a config keeps its colour in every figure
                 grid, curves = seed_curves(args, rows, env_id, config, tag)
                 if not len(curves):
                     continue
-                ax.plot(grid, np.nanmean(curves, 0), label=f"{config} ({len(curves)} seeds)")
-                ax.fill_between(grid, np.nanmin(curves, 0), np.nanmax(curves, 0), alpha=0.2)
+                ax.plot(grid, np.nanmean(curves, 0), color=f"C{number}", label=f"{config} ({len(curves)} seeds)")
+                ax.fill_between(grid, np.nanmin(curves, 0), np.nanmax(curves, 0), color=f"C{number}", alpha=0.2)
             ax.set(title=env_id, xlabel="environment steps", ylabel=ylabel)
             ax.legend()
         fig.tight_layout()
@@ -493,12 +493,12 @@ def plot_fig1(args: Args):
     fig, axes = plt.subplots(2, 4, figsize=(16, 7), squeeze=False)
     for ax, env_id in zip(axes.flat, PAPER_TASKS, strict=True):
         ax.set(title=env_id, xlabel="environment steps")
-        for config, label in FIG1_CONFIGS.items():
+        for number, (config, label) in enumerate(FIG1_CONFIGS.items()):  # a config keeps its colour in every panel
             grid, curves = seed_curves(args, rows, env_id, config, "charts/episodic_return")
             if not len(curves):
                 continue
-            ax.plot(grid, np.nanmean(curves, 0), label=f"{label} ({len(curves)} seeds)")
-            ax.fill_between(grid, np.nanmin(curves, 0), np.nanmax(curves, 0), alpha=0.2)
+            ax.plot(grid, np.nanmean(curves, 0), color=f"C{number}", label=f"{label} ({len(curves)} seeds)")
+            ax.fill_between(grid, np.nanmin(curves, 0), np.nanmax(curves, 0), color=f"C{number}", alpha=0.2)
         if ax.lines:
             ax.legend(fontsize=7)
         else:

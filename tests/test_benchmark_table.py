@@ -101,6 +101,29 @@ def test_a_runs_curves_are_kept_beside_the_csv_and_plotted_without_its_work_fold
     assert training[0, -1] == 60.0
 
 
+def test_a_config_keeps_its_colour_when_the_configs_before_it_have_no_rows(tmp_path, monkeypatch):
+    import matplotlib.figure
+    from torch.utils.tensorboard import SummaryWriter
+
+    runner = load_benchmark("run")
+    args = runner.Args(csv=tmp_path / "fig1.csv", work=tmp_path / "work")
+    row = dict.fromkeys(runner.FIELDS, 0) | {"env_id": "Hopper-v5", "config": "pref700", "seed": 1}
+    runner.append_row(args.csv, row | {"total_timesteps": 1000})
+    writer = SummaryWriter(args.work / "Hopper-v5__pref700__1" / "runs" / "Hopper-v5__run")
+    for step in (500, 1000):
+        writer.add_scalar("charts/episodic_return", 1.0, step)
+        writer.add_scalar("charts/training_return", 1.0, step)
+    writer.close()
+    runner.record_curves(args, runner.read_rows(args.csv))
+    figures = []
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", lambda figure, *a, **k: figures.append(figure))
+    runner.plot_fig1(args)
+    runner.plot(args)
+    fig1_panel = figures[0].axes[runner.PAPER_TASKS.index("Hopper-v5")]
+    assert [line.get_color() for line in fig1_panel.lines] == [f"C{list(runner.FIG1_CONFIGS).index('pref700')}"]
+    assert figures[1].axes[0].lines[0].get_color() == f"C{list(runner.CONFIGS).index('pref700')}" != "C0"
+
+
 def test_final_reward_fit_reads_the_reward_of_living_in_the_oracles_units():
     final_reward = load_benchmark("final_reward")
     oracle = np.array([1.0, 2.0, 4.0, 3.5])

@@ -63,10 +63,13 @@ def play(envs, obs, num_steps):
     """Random play as the script's rollout loop sees it: stacks before each step, actions, rewards, dones, game ends."""
     stacks, actions, rewards, dones, ends, lives = [], [], [], [], [], []
     for _ in range(num_steps):
-        stacks.append(obs), actions.append(envs.action_space.sample())
+        stacks.append(obs)
+        actions.append(envs.action_space.sample())
         obs, reward, terminated, truncated, infos = envs.step(actions[-1])
         final_info = infos.get("final_info", infos)
-        rewards.append(reward), dones.append(terminated | truncated), lives.append(infos["lives"])
+        rewards.append(reward)
+        dones.append(terminated | truncated)
+        lives.append(infos["lives"])
         ends.append(final_info.get("_episode", np.zeros(envs.num_envs, dtype=bool)))
     return obs, *(np.array(x) for x in (stacks, actions, rewards, dones, ends, lives))
 
@@ -147,29 +150,29 @@ def test_network_shapes():
     assert action.shape == logprob.shape == entropy.shape == (2,) and value.shape == (2, 1)
 
 
+def rmsprop_moves(eps: float, gradient: float = 1e-6, updates: int = 100) -> float:
+    """How far torch's RMSprop with the script's lr and alpha moves a weight whose gradient is always `gradient`."""
+    args = Args()
+    weight = torch.nn.Parameter(torch.zeros(1))
+    optimizer = torch.optim.RMSprop([weight], lr=args.learning_rate, alpha=args.rmsprop_alpha, eps=eps)
+    for _ in range(updates):
+        weight.grad = torch.full((1,), gradient)
+        optimizer.step()
+    return abs(weight.item())
+
+
 def test_rmsprop_eps_of_sqrt_1e5_moves_a_weight_of_tiny_gradient_as_baselines_tf_rmsprop_does():
     # baselines' TF RMSProp: step = lr g / sqrt(v + 1e-5). torch's with eps=1e-5 (the default), step = lr g / (sqrt(v) +
     # 1e-5), moves a weight whose gradient is 1e-6 by lr / 11 an update; --rmsprop-eps 1e-5**0.5 is TF's floor
     args = Args()
-    weight = torch.nn.Parameter(torch.zeros(1))
-    optimizer = torch.optim.RMSprop([weight], lr=args.learning_rate, alpha=args.rmsprop_alpha, eps=1e-5**0.5)
-    v = 0.0
-    tf_weight = 0.0
+    v, tf_moved = 0.0, 0.0
     for _ in range(100):
-        weight.grad = torch.full((1,), 1e-6)
-        optimizer.step()
         v = args.rmsprop_alpha * v + (1 - args.rmsprop_alpha) * 1e-12
-        tf_weight -= args.learning_rate * 1e-6 / np.sqrt(v + 1e-5)
-    assert abs(weight.item()) < 2 * abs(tf_weight)  # with eps=1e-5: 300x as far
-    assert abs(weight.item()) < 1e-3 * 100 * args.learning_rate
-    default = torch.nn.Parameter(torch.zeros(1))
-    optimizer = torch.optim.RMSprop([default], lr=args.learning_rate, alpha=args.rmsprop_alpha, eps=args.rmsprop_eps)
-    for _ in range(100):
-        default.grad = torch.full((1,), 1e-6)
-        optimizer.step()
-    assert abs(default.item()) > 100 * abs(
-        tf_weight
-    )  # the default: torch's eps, the speed that learns Pong in 10M frames
+        tf_moved += args.learning_rate * 1e-6 / np.sqrt(v + 1e-5)
+    assert rmsprop_moves(eps=1e-5**0.5) < 2 * tf_moved  # with eps=1e-5: 300x as far
+    assert rmsprop_moves(eps=1e-5**0.5) < 1e-3 * 100 * args.learning_rate
+    # the default: torch's eps, the speed that learns Pong in 10M frames
+    assert rmsprop_moves(eps=args.rmsprop_eps) > 100 * tf_moved
 
 
 def test_a2c_reward_is_one_affine_map_of_the_members_fitted_on_other_steps_with_the_reward_std():
@@ -180,7 +183,8 @@ def test_a2c_reward_is_one_affine_map_of_the_members_fitted_on_other_steps_with_
     ensemble = RewardEnsemble(ensemble_size=3, dropout=0.5)
     with torch.no_grad():  # members of very different scales and offsets, so that the per-member step matters
         for member, scale, offset in zip(ensemble.members, [1.0, 20.0, 0.2], [0.0, 5.0, -3.0], strict=True):
-            member[-1].weight.mul_(scale), member[-1].bias.add_(offset)
+            member[-1].weight.mul_(scale)
+            member[-1].bias.add_(offset)
     fitted = torch.randint(0, 256, (64, 2, 4, 84, 84), dtype=torch.uint8)  # (steps, envs, ...), as a rollout
     fresh = torch.randint(128, 256, (32, 2, 4, 84, 84), dtype=torch.uint8)  # other, brighter steps
     ensemble.fit_normalization(fitted)
@@ -243,7 +247,9 @@ def test_pool_rebuilds_the_stacks_never_crosses_a_game_end_and_keeps_its_memory_
             torch.tensor(rollout_ends),
             member_rewards[-1],
         )
-        stacks.append(rollout), actions.append(rollout_actions), ends.append(rollout_ends)
+        stacks.append(rollout)
+        actions.append(rollout_actions)
+        ends.append(rollout_ends)
         assert pool_nbytes(pool) == nbytes
         assert (len(pool.valid_starts()) > 0) == (pool.steps >= length)  # a whole segment from 25 steps on
     stacks, actions, ends = np.concatenate(stacks), np.concatenate(actions), np.concatenate(ends)

@@ -181,10 +181,12 @@ def reward_model_accuracy(
         for _ in range(2048):
             # the initial policy's actions, N(0, 1), as the env executes them
             action = np.clip(rng.normal(size=act_dim), env.unwrapped.action_space.low, env.unwrapped.action_space.high)
-            rollout["obs"].append(obs), rollout["actions"].append(action)
+            rollout["obs"].append(obs)
+            rollout["actions"].append(action)
             obs, reward, terminated, truncated, info = env.step(action)
             reward = reward if paid is None else paid(reward, info)
-            rollout["rewards"].append(reward), rollout["ends"].append(terminated or truncated)
+            rollout["rewards"].append(reward)
+            rollout["ends"].append(terminated or truncated)
             rollout["terminations"].append(terminated)
             if terminated or truncated:
                 obs, _ = env.reset()

@@ -120,7 +120,8 @@ def constructed_ensemble(slopes, obs_dim):
     with torch.no_grad():
         first, second, last = (layer for layer in ensemble.net if hasattr(layer, "weight"))
         for layer in (first, second, last):
-            layer.weight.zero_(), layer.bias.zero_()
+            layer.weight.zero_()
+            layer.bias.zero_()
         first.weight[:, 0, 0] = second.weight[:, 0, 0] = 1.0
         last.weight[:, 0, 0] = torch.tensor(slopes)
     return ensemble

@@ -75,7 +75,8 @@ def constructed_ensemble(slopes):
     with torch.no_grad():
         first, second, last = (layer for layer in ensemble.net if hasattr(layer, "weight"))
         for layer in (first, second, last):
-            layer.weight.zero_(), layer.bias.zero_()
+            layer.weight.zero_()
+            layer.bias.zero_()
         first.weight[:, 0, 0] = 1.0
         second.weight[:, 0, 0] = 1.0
         last.weight[:, 0, 0] = torch.tensor(slopes)
@@ -269,7 +270,9 @@ def test_absorbing_state_earns_zero_and_comparisons_with_ended_segments_learn_th
         mu = oracle_label(sign * alive_steps.float())
         for _ in range(300):
             loss = preference_loss(ensemble.segment_returns(obs, actions), mu, label_noise=0.1).mean()
-            optimizer.zero_grad(), loss.backward(), optimizer.step()
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
         rollout = torch.randn(500, 1, 3)
         reward = ensemble.fit_normalization(rollout, torch.zeros(500, 1, 1), center=False)
         assert reward.pow(2).mean().item() == pytest.approx(1.0, abs=1e-4)
@@ -448,7 +451,8 @@ def test_the_oracle_pays_the_standard_reward_control_cost_included(env_id):
     rater sees a limb thrash); on Reacher that cost is most of a random arm's reward."""
     oracle = OracleReward(gym.make(env_id), oracle_reward=True)
     standard = gym.make(env_id)
-    oracle.reset(seed=0), standard.reset(seed=0)
+    oracle.reset(seed=0)
+    standard.reset(seed=0)
     control_costs, oracle_rewards = [], []
     for action in np.random.default_rng(0).uniform(-1, 1, (40, *standard.action_space.shape)):
         _, reward, terminated, _, info = oracle.step(action)
@@ -456,7 +460,8 @@ def test_the_oracle_pays_the_standard_reward_control_cost_included(env_id):
         if terminated:
             break
         assert reward == pytest.approx(standard_reward, abs=1e-9)
-        control_costs.append(info["reward_ctrl"]), oracle_rewards.append(reward)
+        control_costs.append(info["reward_ctrl"])
+        oracle_rewards.append(reward)
     if env_id == "Reacher-v5":
         assert sum(control_costs) < 0.5 * sum(oracle_rewards) < 0
 
