@@ -9,6 +9,7 @@ ratio of the second to the first on an otherwise idle machine.
 """
 
 import argparse
+import math
 import os
 import re
 import shlex
@@ -36,12 +37,24 @@ def timed_progress(command: str, seconds: float, paced: list):
             stdout=subprocess.PIPE,
             text=True,
         )
-        threading.Timer(seconds, proc.kill).start()
+        stop = threading.Timer(seconds, proc.kill)
+        stop.start()
         for line in proc.stdout:
             match = PROGRESS.match(line)
             if match and "random-policy phase" not in line:
                 paced.append((time.time(), int(match.group(1))))
         proc.wait()
+        stop.cancel()  # a run that ended by itself: the timer would keep the process alive for `seconds`
+
+
+def rl_pace(paced: list, skip: float) -> float:
+    """Agent steps per second over the RL progress lines `paced` ((time, step) each), those of the first `skip` seconds
+    after the first line left out; NaN where fewer than two lines remain."""
+    kept = [(t, step) for t, step in paced if t >= paced[0][0] + skip] if paced else []
+    if len(kept) < 2:
+        return float("nan")
+    (t0, step0), (t1, step1) = kept[0], kept[-1]
+    return (step1 - step0) / (t1 - t0)
 
 
 if __name__ == "__main__":
@@ -61,12 +74,9 @@ if __name__ == "__main__":
         thread.start()
     for thread in threads:
         thread.join()
-    pace = {}
-    for name, lines in paced.items():
-        kept = [(t, step) for t, step in lines if t >= lines[0][0] + options.skip] if lines else []
-        if len(kept) < 2:
+    pace = {name: rl_pace(lines, options.skip) for name, lines in paced.items()}
+    for name, command in (("first", options.first), ("second", options.second)):
+        if math.isnan(pace[name]):
             sys.exit(f"error: --{name} printed too few RL progress lines in {options.seconds} s; give more --seconds")
-        (t0, step0), (t1, step1) = kept[0], kept[-1]
-        pace[name] = (step1 - step0) / (t1 - t0)
-        print(f"{name}: {pace[name]:.0f} agent steps/s over {step1 - step0} RL steps ({getattr(options, name)})")
+        print(f"{name}: {pace[name]:.0f} agent steps/s, its first {options.skip:.0f} s of RL left out ({command})")
     print(f"ratio, second to first: {pace['second'] / pace['first']:.2f}")

@@ -234,3 +234,22 @@ def test_an_atari_grid_run_stopped_by_a_sessions_end_continues_from_its_checkpoi
     rows = load_benchmark("run").read_rows(tmp_path / "atari.csv")
     assert [int(r["total_timesteps"]) for r in rows] == [6000, 8000]
     assert "| PongNoFrameskip-v4 | env | 1 | 0.032M |" in (tmp_path / "atari.md").read_text()
+
+
+def test_rl_pace_is_the_rate_of_the_rl_progress_lines_after_the_warm_up():
+    rl_pace = load_benchmark("rl_pace")
+    paced = [(100.0, 0), (110.0, 1000), (120.0, 3000), (130.0, 5000)]  # (time, step)
+    assert rl_pace.rl_pace(paced, skip=15.0) == 200.0  # the lines at 120 and 130 s
+    assert rl_pace.rl_pace(paced, skip=0.0) == 5000 / 30
+    assert np.isnan(rl_pace.rl_pace(paced, skip=25.0)) and np.isnan(rl_pace.rl_pace([], skip=0.0))
+
+
+def test_rl_pace_reads_the_rl_progress_lines_of_a_real_run_and_not_the_random_policy_phase():
+    """A tiny preference run: one random-policy rollout of 512 steps, then five of RL, each printing its step."""
+    rl_pace = load_benchmark("rl_pace")
+    tiny = "--total-timesteps 3072 --num-steps 512 --num-minibatches 4 --update-epochs 2 --eval-episodes 1"
+    paced = []
+    rl_pace.timed_progress(f"prefppo_continuous.py --env-id Hopper-v5 {tiny} --num-labels 12 --pretrain-epochs 5",
+                           seconds=600, paced=paced)  # fmt: skip
+    assert [step for _, step in paced] == [1024, 1536, 2048, 2560, 3072]
+    assert [t for t, _ in paced] == sorted(t for t, _ in paced)
