@@ -41,7 +41,7 @@ def timed_progress(command: str, seconds: float, paced: list):
         stop.start()
         for line in proc.stdout:
             match = PROGRESS.match(line)
-            if match and "random-policy phase" not in line:
+            if match:  # the random-policy phase's lines do not match: they name the phase before SPS
                 paced.append((time.time(), int(match.group(1))))
         proc.wait()
         stop.cancel()  # a run that ended by itself: the timer would keep the process alive for `seconds`

@@ -447,6 +447,12 @@ def seed_curves(args: Args, rows: list[dict], env_id: str, config: str, tag: str
     return grid, np.array(curves)
 
 
+def draw_seeds(ax, grid, curves, colour: str, label: str):
+    """The seeds' mean curve and their min-max band, in one colour, labelled with the number of seeds."""
+    ax.plot(grid, np.nanmean(curves, 0), color=colour, label=f"{label} ({len(curves)} seeds)")
+    ax.fill_between(grid, np.nanmin(curves, 0), np.nanmax(curves, 0), color=colour, alpha=0.2)
+
+
 def plot(args: Args):
     import matplotlib
 
@@ -463,8 +469,7 @@ def plot(args: Args):
                 grid, curves = seed_curves(args, rows, env_id, config, tag)
                 if not len(curves):
                     continue
-                ax.plot(grid, np.nanmean(curves, 0), color=f"C{number}", label=f"{config} ({len(curves)} seeds)")
-                ax.fill_between(grid, np.nanmin(curves, 0), np.nanmax(curves, 0), color=f"C{number}", alpha=0.2)
+                draw_seeds(ax, grid, curves, f"C{number}", config)
             ax.set(title=env_id, xlabel="environment steps", ylabel=ylabel)
             ax.legend()
         fig.tight_layout()
@@ -497,8 +502,7 @@ def plot_fig1(args: Args):
             grid, curves = seed_curves(args, rows, env_id, config, "charts/episodic_return")
             if not len(curves):
                 continue
-            ax.plot(grid, np.nanmean(curves, 0), color=f"C{number}", label=f"{label} ({len(curves)} seeds)")
-            ax.fill_between(grid, np.nanmin(curves, 0), np.nanmax(curves, 0), color=f"C{number}", alpha=0.2)
+            draw_seeds(ax, grid, curves, f"C{number}", label)
         if ax.lines:
             ax.legend(fontsize=7)
         else:

@@ -77,19 +77,24 @@ def test_rows_say_what_libraries_they_ran_on_and_old_csvs_keep_their_columns(tmp
     assert list(read) == old_fields and read["command"] == "python prefppo_continuous.py"
 
 
-def test_a_runs_curves_are_kept_beside_the_csv_and_plotted_without_its_work_folder(tmp_path):
+def log_episodes(folder: Path, episodes: list):
+    """A run folder's TensorBoard events as the script writes them: each (step, return) an episode that ended at that
+    step, with a training return of twice its standard one."""
     from torch.utils.tensorboard import SummaryWriter
 
+    writer = SummaryWriter(folder / "runs" / "Hopper-v5__run")
+    for step, value in episodes:
+        writer.add_scalar("charts/episodic_return", value, step)
+        writer.add_scalar("charts/training_return", 2 * value, step)
+    writer.close()
+
+
+def test_a_runs_curves_are_kept_beside_the_csv_and_plotted_without_its_work_folder(tmp_path):
     runner = load_benchmark("run")
     args = runner.Args(csv=tmp_path / "fig1.csv", work=tmp_path / "work")
     row = dict.fromkeys(runner.FIELDS, 0) | {"env_id": "Hopper-v5", "config": "env", "seed": 1, "total_timesteps": 1000}
     runner.append_row(args.csv, row)
-    folder = args.work / "Hopper-v5__env__1"
-    writer = SummaryWriter(folder / "runs" / "Hopper-v5__run")
-    for step, value in [(960, 10.0), (980, 20.0), (1000, 60.0), (500, 7.0)]:  # episodes ending at those steps
-        writer.add_scalar("charts/episodic_return", value, step)
-        writer.add_scalar("charts/training_return", 2 * value, step)
-    writer.close()
+    log_episodes(args.work / "Hopper-v5__env__1", [(960, 10.0), (980, 20.0), (1000, 60.0), (500, 7.0)])
     assert runner.record_curves(args, runner.read_rows(args.csv)) == 1
     assert runner.record_curves(args, runner.read_rows(args.csv)) == 0  # kept once
     shutil.rmtree(args.work)  # a new checkout: the CSV and its curves, no work folder
@@ -103,17 +108,12 @@ def test_a_runs_curves_are_kept_beside_the_csv_and_plotted_without_its_work_fold
 
 def test_a_config_keeps_its_colour_when_the_configs_before_it_have_no_rows(tmp_path, monkeypatch):
     import matplotlib.figure
-    from torch.utils.tensorboard import SummaryWriter
 
     runner = load_benchmark("run")
     args = runner.Args(csv=tmp_path / "fig1.csv", work=tmp_path / "work")
     row = dict.fromkeys(runner.FIELDS, 0) | {"env_id": "Hopper-v5", "config": "pref700", "seed": 1}
     runner.append_row(args.csv, row | {"total_timesteps": 1000})
-    writer = SummaryWriter(args.work / "Hopper-v5__pref700__1" / "runs" / "Hopper-v5__run")
-    for step in (500, 1000):
-        writer.add_scalar("charts/episodic_return", 1.0, step)
-        writer.add_scalar("charts/training_return", 1.0, step)
-    writer.close()
+    log_episodes(args.work / "Hopper-v5__pref700__1", [(500, 1.0), (1000, 1.0)])
     runner.record_curves(args, runner.read_rows(args.csv))
     figures = []
     monkeypatch.setattr(matplotlib.figure.Figure, "savefig", lambda figure, *a, **k: figures.append(figure))
@@ -247,9 +247,10 @@ def test_rl_pace_is_the_rate_of_the_rl_progress_lines_after_the_warm_up():
 def test_rl_pace_reads_the_rl_progress_lines_of_a_real_run_and_not_the_random_policy_phase():
     """A tiny preference run: one random-policy rollout of 512 steps, then five of RL, each printing its step."""
     rl_pace = load_benchmark("rl_pace")
-    tiny = "--total-timesteps 3072 --num-steps 512 --num-minibatches 4 --update-epochs 2 --eval-episodes 1"
+    from test_prefppo_runs import TINY  # 3072 steps of 512 a rollout
+
     paced = []
-    rl_pace.timed_progress(f"prefppo_continuous.py --env-id Hopper-v5 {tiny} --num-labels 12 --pretrain-epochs 5",
-                           seconds=600, paced=paced)  # fmt: skip
+    command = f"prefppo_continuous.py --env-id Hopper-v5 {' '.join(TINY)} --num-labels 12 --pretrain-epochs 5"
+    rl_pace.timed_progress(command, seconds=600, paced=paced)
     assert [step for _, step in paced] == [1024, 1536, 2048, 2560, 3072]
     assert [t for t, _ in paced] == sorted(t for t, _ in paced)
