@@ -84,6 +84,8 @@ class Args(OptionalArgs):  # the optional features' flags (--resume, --teacher-b
     """the target KL divergence threshold"""
     bootstrap_truncation: bool = True
     """a time limit is not an end: PPO bootstraps from the value of the state it cut off (off: CleanRL's PPO)"""
+    fixed_horizon: bool | None = None
+    """App. A's fixed horizon, termination hidden (None: when learning Ant's reward; False: episodes end, absorbing)"""
 
     # Preference learning arguments (Sec. 2.2 and App. A.1 of the paper)
     reward_source: Literal["pref", "env"] = "pref"
@@ -135,6 +137,11 @@ class Args(OptionalArgs):  # the optional features' flags (--resume, --teacher-b
 # Segment lengths (steps) of the 1.5 s clips of rl-teacher (github.com/nottombrown/rl-teacher), its rl_teacher/envs.py.
 SEGMENT_LENGTH = dict(Hopper=60, Walker2d=45, HalfCheetah=30, Swimmer=60, Ant=30)
 SEGMENT_LENGTH |= dict.fromkeys(["Reacher", "InvertedPendulum", "InvertedDoublePendulum"], 15)
+# The tasks whose reward is learned in the paper's fixed-horizon episodes (App. A) unless --fixed-horizon says.
+# Elsewhere an episode ends as in the standard env: there a random-policy episode ends in a fall (Hopper's and
+# Walker2d's angle, 40 of 40), and a fixed horizon leaves the body on the ground for most of its 1000 steps (Hopper:
+# 38-49, NOTEBOOK). Ant's end in a bounce (the torso above 1.0 m, 38 of 40), which PrefPPO learns to reach on purpose.
+FIXED_HORIZON_TASKS = ("Ant",)
 
 
 def fill_in_runtime_args(args: Args) -> None:
@@ -143,6 +150,8 @@ def fill_in_runtime_args(args: Args) -> None:
     args.batch_size = int(args.num_envs * args.num_steps)
     args.minibatch_size = int(args.batch_size // args.num_minibatches)
     args.num_iterations = args.total_timesteps // args.batch_size
+    if args.fixed_horizon is None:  # PPO on the true reward keeps the standard env's ends: the published baseline
+        args.fixed_horizon = args.reward_source == "pref" and args.env_id.split("-")[0] in FIXED_HORIZON_TASKS
     if args.reward_source == "pref":
         if args.segment_length is None:
             args.segment_length = SEGMENT_LENGTH.get(args.env_id.split("-")[0], min(60, round(1.5 / dt)))
@@ -164,7 +173,8 @@ TEACHER_REWARD = {
 class OracleReward(gym.Wrapper):
     """With `oracle_reward`, pays the reward the oracle judges by: the env's, less an unhealthy state's healthy bonus
     (falling is worse than the absorbing state's 0), plus what a rater sees of a pendulum. Each episode reports the
-    standard env's return, for comparison with published PPO numbers, and the return the learner was paid."""
+    standard env's return up to where it ends (a fixed horizon runs past it), for comparison with published PPO
+    numbers, and the return the learner was paid."""
 
     def __init__(self, env: gym.Env, oracle_reward: bool):
         super().__init__(env)
@@ -175,37 +185,53 @@ class OracleReward(gym.Wrapper):
 
     def reset(self, **kwargs):
         self.standard_return, self.standard_length, self.training_return = 0.0, 0, 0.0
+        self.standard_done = False
         return self.env.reset(**kwargs)
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        self.standard_return += float(reward)
-        self.standard_length += 1
+        healthy = getattr(self.env.unwrapped, "is_healthy", True)  # known with terminate_when_unhealthy=False too
+        if not self.standard_done:
+            self.standard_return += float(reward)
+            self.standard_length += 1
+            self.standard_done = terminated or not healthy
         if self.oracle_reward:
-            healthy = getattr(self.env.unwrapped, "is_healthy", True)  # known with terminate_when_unhealthy=False too
             reward = float(reward) + self.visible_terms(self.env.unwrapped) - (0.0 if healthy else self.healthy_reward)
         self.training_return += float(reward)
-        if terminated or truncated:  # --fixed-horizon's FixedHorizon, inside, reports the standard return itself
-            info.setdefault("standard_return", self.standard_return)
-            info.setdefault("standard_length", self.standard_length)
+        if terminated or truncated:
+            info["standard_return"] = self.standard_return
+            info["standard_length"] = self.standard_length
             info["training_return"] = self.training_return
         return obs, reward, terminated, truncated, info
+
+
+def make_unending(env_id: str, **kwargs) -> gym.Env:
+    """The env, kept running when unhealthy where it has that switch."""
+    try:
+        return gym.make(env_id, terminate_when_unhealthy=False, **kwargs)
+    except TypeError:  # HalfCheetah, Swimmer, ...: nothing to switch off, FixedHorizon hides the rest
+        return gym.make(env_id, **kwargs)
+
+
+class FixedHorizon(gym.Wrapper):
+    """Hides termination from the learner (App. A): every episode runs to the time limit."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward, False, truncated, info
 
 
 def make_env(env_id, idx, capture_video, run_name, fixed_horizon, oracle_reward=False):
     def thunk():
         render = dict(render_mode="rgb_array") if capture_video and idx == 0 else {}
+        env = make_unending(env_id, **render) if fixed_horizon else gym.make(env_id, **render)
+        env = OracleReward(env, oracle_reward or fixed_horizon)  # the fixed horizon pays the oracle's reward
         if fixed_horizon:
-            from prefrl_utils.fixed_horizon import FixedHorizon, make_unending
-
-            env = FixedHorizon(make_unending(env_id, **render))
-        else:
-            env = gym.make(env_id, **render)
+            env = FixedHorizon(env)
         if render:
             from prefrl_utils.render import track_agent  # a camera that follows the agent
 
             env = gym.wrappers.RecordVideo(track_agent(env), f"videos/{run_name}")
-        env = OracleReward(env, oracle_reward or fixed_horizon)  # the fixed horizon pays the oracle's reward
         return gym.wrappers.ClipAction(env)
 
     return thunk

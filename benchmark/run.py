@@ -36,12 +36,12 @@ REPO = Path(__file__).resolve().parents[1]
 HERE = REPO / "benchmark"
 CONFIGS = {
     "env": ["--reward-source", "env"],
-    "env-fixed": ["--reward-source", "env", "--fixed-horizon"],  # true reward, no termination: the paper's envs
+    "env-fixed": ["--reward-source", "env", "--fixed-horizon", "True"],  # true reward, no termination: the paper's envs
     "pref1400": ["--num-labels", "1400"],
     "pref700": ["--num-labels", "700"],
     "pref350": ["--num-labels", "350"],
-    # the paper's fixed-horizon episodes (App. A), not the default
-    "pref1400-fixed": ["--num-labels", "1400", "--fixed-horizon"],
+    # the paper's fixed-horizon episodes (App. A), the default on Ant only (FIXED_HORIZON_TASKS)
+    "pref1400-fixed": ["--num-labels", "1400", "--fixed-horizon", "True"],
     # T0 = 2e5 is 0.2 of the default 1M-step run, as App. A.1's 2e6 is of its 1e7-step MuJoCo runs (not scaled with
     # --total-timesteps)
     "pref1400-horizon0.2": ["--num-labels", "1400", "--label-schedule-horizon", "2e5"],

@@ -14,7 +14,6 @@ logic is the same.
 - targets: the regression target of Sec. 3.3 (`--reward-loss regression`)
 - evals: the final policy's evaluation on the standard env (`--eval-episodes`)
 - reward_trainer: the Atari reward trainer's own process (`--async-reward`, the default; Sec. 2.1)
-- fixed_horizon: the paper's fixed-horizon episodes, which hide termination (`--fixed-horizon`, MuJoCo)
 """
 
 

@@ -39,8 +39,6 @@ class SharedOptionalArgs:
 class OptionalArgs(SharedOptionalArgs):
     eval_episodes: int = 10
     """episodes of the standard env run with the final deterministic policy (0 skips the evaluation)"""
-    fixed_horizon: bool = False
-    """the paper's fixed-horizon episodes (App. A); off: episodes end as in the standard env, in an absorbing state"""
 
     # Offline data: queries cut from recorded trajectories, some of known reward (format in prefrl_utils/README.md)
     offline_dataset: str | None = None

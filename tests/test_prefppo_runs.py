@@ -28,7 +28,7 @@ TINY = ["--total-timesteps", "3072", "--num-steps", "512", "--num-minibatches", 
 
 
 @pytest.mark.parametrize(
-    "env_id, flags", [("Hopper-v5", []), ("HalfCheetah-v5", []), ("Hopper-v5", ["--fixed-horizon"])]
+    "env_id, flags", [("Hopper-v5", []), ("HalfCheetah-v5", []), ("Hopper-v5", ["--fixed-horizon", "True"])]
 )
 def test_preference_run_logs_and_saves(run_script, tmp_path, env_id, flags):
     proc = run_script("prefppo_continuous.py", "--env-id", env_id, *TINY, "--num-labels", "12",

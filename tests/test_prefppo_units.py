@@ -12,9 +12,11 @@ from conftest import assert_l2_steps, assert_one_line_error, numeric_kind, outsi
 from gymnasium.wrappers.utils import RunningMeanStd
 
 from prefppo_continuous import (
+    FIXED_HORIZON_TASKS,
     L2_RANGE,
     Agent,
     Args,
+    FixedHorizon,
     OracleReward,
     Preferences,
     RewardEnsemble,
@@ -23,6 +25,7 @@ from prefppo_continuous import (
     fill_in_runtime_args,
     labels_wanted,
     learned_rewards,
+    make_unending,
     normalize_obs,
     oracle_label,
     pick_queries,
@@ -32,7 +35,6 @@ from prefppo_continuous import (
     truncation_values,
 )
 from prefrl_utils.checks import FLAG_RANGES, check_ranges
-from prefrl_utils.fixed_horizon import FixedHorizon, make_unending
 from prefrl_utils.offline import sample_segments
 
 
@@ -310,7 +312,7 @@ def test_learned_rewards_centre_on_the_rollout_until_a_segment_ends_then_scale_o
 
 def test_training_env_never_terminates_and_reports_the_standard_return():
     actions = np.random.default_rng(0).uniform(-1, 1, (1000, 3))
-    env = OracleReward(FixedHorizon(make_unending("Hopper-v5")), oracle_reward=True)
+    env = FixedHorizon(OracleReward(make_unending("Hopper-v5"), oracle_reward=True))
     env.reset(seed=3)
     fixed_return = 0.0
     for t, action in enumerate(actions):
@@ -399,6 +401,41 @@ def test_default_segment_length_follows_the_table():
     args = Args(env_id="Pusher-v5")  # not in the table: 1.5 s of 0.05 s steps
     fill_in_runtime_args(args)
     assert args.segment_length == 30
+
+
+def test_fixed_horizon_by_default_where_the_table_says_for_learned_rewards_only():
+    cases = [
+        (dict(env_id="Ant-v5"), True),
+        (dict(env_id="Hopper-v5"), False),
+        (dict(env_id="Ant-v5", reward_source="env"), False),  # the baseline is PPO on the standard env
+        (dict(env_id="Ant-v5", fixed_horizon=False), False),  # a given --fixed-horizon wins
+        (dict(env_id="Hopper-v5", fixed_horizon=True), True),
+    ]
+    for fields, fixed_horizon in cases:
+        args = Args(**fields)
+        fill_in_runtime_args(args)
+        assert args.fixed_horizon is fixed_horizon, fields
+
+
+TORSO_HEIGHT = {"Hopper-v5": 1, "Walker2d-v5": 1, "Ant-v5": 2}  # the qpos entry that healthy_z_range bounds
+
+
+@pytest.mark.parametrize("env_id", TORSO_HEIGHT)
+def test_the_fixed_horizon_tasks_are_those_whose_random_episodes_end_in_a_bounce(env_id):
+    """A bounce (the torso above healthy_z_range) is a state the body lands from, which a learner can reach to end
+    an episode on purpose; a fall (Hopper's and Walker2d's angle) is for good."""
+    env = gym.wrappers.ClipAction(gym.make(env_id))
+    rng = np.random.default_rng(0)
+    bounces = 0
+    for episode in range(20):
+        env.reset(seed=episode)
+        terminated = truncated = False
+        while not (terminated or truncated):
+            _, _, terminated, truncated, _ = env.step(rng.normal(size=env.action_space.shape))
+        torso_height = env.unwrapped.data.qpos[TORSO_HEIGHT[env_id]]
+        bounces += terminated and torso_height > env.unwrapped._healthy_z_range[1]
+    in_table = env_id.split("-")[0] in FIXED_HORIZON_TASKS
+    assert bounces >= 15 if in_table else bounces == 0
 
 
 def test_reward_model_inputs_are_standardised_once_by_the_pool_ignoring_the_absorbing_state():
