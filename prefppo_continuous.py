@@ -137,15 +137,17 @@ class Args(OptionalArgs):  # the optional features' flags (--resume, --teacher-b
 # Segment lengths (steps) of the 1.5 s clips of rl-teacher (github.com/nottombrown/rl-teacher), its rl_teacher/envs.py.
 SEGMENT_LENGTH = dict(Hopper=60, Walker2d=45, HalfCheetah=30, Swimmer=60, Ant=30)
 SEGMENT_LENGTH |= dict.fromkeys(["Reacher", "InvertedPendulum", "InvertedDoublePendulum"], 15)
-# The tasks whose reward is learned in the paper's fixed-horizon episodes (App. A) unless --fixed-horizon says.
-# Elsewhere an episode ends as in the standard env: there a random-policy episode ends in a fall (Hopper's and
-# Walker2d's angle, 40 of 40), and a fixed horizon leaves the body on the ground for most of its 1000 steps (Hopper:
-# 38-49, NOTEBOOK). Ant's end in a bounce (the torso above 1.0 m, 38 of 40), which PrefPPO learns to reach on purpose.
+# The tasks whose reward is learned in the paper's fixed-horizon episodes (App. A) unless --fixed-horizon says. An
+# episode's end is an absorbing state worth 0 (SegmentPool.add), so where living pays less, ending is what r̂ teaches.
+# A random Ant earns about -1.1 a step, and its episodes end in a bounce, the torso above healthy_z_range (38 of 40):
+# PrefPPO learned to bounce on purpose (1400 labels: 77, against PPO's 535; hidden, 775). Hopper and Walker2d end
+# when they tilt past their angle range (40 of 40 each), and with a fixed horizon a fallen Hopper lies on the ground
+# for most of its 1000 steps (PrefPPO 38-49, PPO 572 against 2853; NOTEBOOK). HalfCheetah, Swimmer, Reacher never end.
 FIXED_HORIZON_TASKS = ("Ant",)
 
 
 def fill_in_runtime_args(args: Args) -> None:
-    """CleanRL's fields computed in runtime, and the task's segment length."""
+    """CleanRL's fields computed in runtime, the task's segment length and whether its episodes have a fixed horizon."""
     dt = check_env(args.env_id)
     args.batch_size = int(args.num_envs * args.num_steps)
     args.minibatch_size = int(args.batch_size // args.num_minibatches)

@@ -59,7 +59,8 @@ if __name__ == "__main__":
     indent = source[: source.index(RELABEL)].rsplit("\n", 1)[1]
     if options.random_phase_only:
         source = source.replace(ASK, "return 0  # the diagnostic: no teacher, no query asked")
-        source = source.replace(ENVS, ENVS.replace("learn_reward)", "False)"))  # the env's own reward, not the oracle's
+        # the standard env's ends and its own reward, not the oracle's (which a fixed horizon, Ant's default, pays)
+        source = source.replace(ENVS, ENVS.replace("args.fixed_horizon, learn_reward)", "False, False)"))
     paid_line = "frozen_reward(raw_obs, executed_actions)" if options.checkpoint else "rewards.clone()"
     if options.oracle and options.renormalize:  # what the live r̂ gets on a task that never ends, of a perfect reward
         paid_line = "(rewards - rewards.mean()) / rewards.std()"

@@ -163,8 +163,8 @@ PAPER_TASKS = [f"{name}-v5" for name in SEGMENT_LENGTH]  # rl-teacher's table: t
 def reward_model_accuracy(
     env_id, num_labels=300, fit_input_scale=True, seed=0, epochs=Args.pretrain_epochs, l2_range=L2_RANGE, paid=None
 ):
-    """The script's pre-training on oracle labels of random-policy segments, as a default run does before RL: the
-    default env (standard episodes, absorbing state after a termination), the oracle's reward, the pretrain epochs;
+    """The script's pre-training on oracle labels of random-policy segments, as a default run does before RL: standard
+    episodes (an absorbing state after a termination; Ant's default hides them), the oracle's reward, the epochs;
     `paid(reward, info)`, if given, replaces the oracle's reward of a step. Returns the ensemble's accuracy on 2,000
     fresh pairs that the oracle does not call equal, its held-out validation accuracy after each epoch, and the
     correlation of its reward with the paid one over the pool's steps. NOTEBOOK.md compares: `fit_input_scale=False`,

@@ -16,7 +16,6 @@ from prefppo_continuous import (
     L2_RANGE,
     Agent,
     Args,
-    FixedHorizon,
     OracleReward,
     Preferences,
     RewardEnsemble,
@@ -25,7 +24,7 @@ from prefppo_continuous import (
     fill_in_runtime_args,
     labels_wanted,
     learned_rewards,
-    make_unending,
+    make_env,
     normalize_obs,
     oracle_label,
     pick_queries,
@@ -312,7 +311,7 @@ def test_learned_rewards_centre_on_the_rollout_until_a_segment_ends_then_scale_o
 
 def test_training_env_never_terminates_and_reports_the_standard_return():
     actions = np.random.default_rng(0).uniform(-1, 1, (1000, 3))
-    env = FixedHorizon(OracleReward(make_unending("Hopper-v5"), oracle_reward=True))
+    env = make_env("Hopper-v5", 0, False, "", fixed_horizon=True)()  # the oracle's reward, as a fixed horizon pays
     env.reset(seed=3)
     fixed_return = 0.0
     for t, action in enumerate(actions):
@@ -410,6 +409,7 @@ def test_fixed_horizon_by_default_where_the_table_says_for_learned_rewards_only(
         (dict(env_id="Ant-v5", reward_source="env"), False),  # the baseline is PPO on the standard env
         (dict(env_id="Ant-v5", fixed_horizon=False), False),  # a given --fixed-horizon wins
         (dict(env_id="Hopper-v5", fixed_horizon=True), True),
+        (dict(env_id="Hopper-v5", reward_source="env", fixed_horizon=True), True),
     ]
     for fields, fixed_horizon in cases:
         args = Args(**fields)
@@ -417,25 +417,55 @@ def test_fixed_horizon_by_default_where_the_table_says_for_learned_rewards_only(
         assert args.fixed_horizon is fixed_horizon, fields
 
 
-TORSO_HEIGHT = {"Hopper-v5": 1, "Walker2d-v5": 1, "Ant-v5": 2}  # the qpos entry that healthy_z_range bounds
+TORSO = {"Hopper-v5": dict(height=1, angle=2), "Walker2d-v5": dict(height=1, angle=2), "Ant-v5": dict(height=2)}
 
 
-@pytest.mark.parametrize("env_id", TORSO_HEIGHT)
+@pytest.mark.parametrize("env_id", TORSO)
 def test_the_fixed_horizon_tasks_are_those_whose_random_episodes_end_in_a_bounce(env_id):
-    """A bounce (the torso above healthy_z_range) is a state the body lands from, which a learner can reach to end
-    an episode on purpose; a fall (Hopper's and Walker2d's angle) is for good."""
+    """A bounce (the torso above healthy_z_range) is a state the body lands from by itself, which a learner can reach
+    to end an episode on purpose; Hopper and Walker2d end when they tilt past healthy_angle_range."""
     env = gym.wrappers.ClipAction(gym.make(env_id))
+    sim = env.unwrapped
+    qpos = TORSO[env_id]  # the entries of sim.data.qpos that the healthy ranges bound
     rng = np.random.default_rng(0)
-    bounces = 0
+    ends = []
     for episode in range(20):
         env.reset(seed=episode)
         terminated = truncated = False
         while not (terminated or truncated):
             _, _, terminated, truncated, _ = env.step(rng.normal(size=env.action_space.shape))
-        torso_height = env.unwrapped.data.qpos[TORSO_HEIGHT[env_id]]
-        bounces += terminated and torso_height > env.unwrapped._healthy_z_range[1]
+        if terminated:
+            bounced = sim.data.qpos[qpos["height"]] > sim._healthy_z_range[1]
+            tilted = (
+                "angle" in qpos
+                and not sim._healthy_angle_range[0] < sim.data.qpos[qpos["angle"]] < sim._healthy_angle_range[1]
+            )
+            ends.append("bounce" if bounced else "tilt" if tilted else "other")
+    assert len(ends) >= 15
     in_table = env_id.split("-")[0] in FIXED_HORIZON_TASKS
-    assert bounces >= 15 if in_table else bounces == 0
+    assert set(ends) == ({"bounce"} if in_table else {"tilt"})
+
+
+def test_fixed_horizon_on_a_pendulum_reports_the_standard_episode_up_to_where_it_ends():
+    """InvertedDoublePendulum has no terminate_when_unhealthy: the env's own termination is hidden from the learner,
+    and the standard episode is the part up to the first one."""
+    env = make_env("InvertedDoublePendulum-v5", 0, False, "", fixed_horizon=True)()
+    standard = gym.make("InvertedDoublePendulum-v5")
+    actions = np.random.default_rng(0).uniform(-1, 1, (1000, env.action_space.shape[0]))
+    env.reset(seed=3)
+    standard.reset(seed=3)
+    standard_return, standard_length, standard_done = 0.0, 0, False
+    for t, action in enumerate(actions):
+        _, _, terminated, truncated, info = env.step(action)
+        assert not terminated
+        assert truncated == (t == 999)
+        if not standard_done:
+            _, reward, standard_done, _, _ = standard.step(action)
+            standard_return += reward
+            standard_length += 1
+    assert standard_length < 100  # random actions end the standard episode early
+    assert info["standard_length"] == standard_length
+    assert info["standard_return"] == pytest.approx(standard_return, rel=1e-9)
 
 
 def test_reward_model_inputs_are_standardised_once_by_the_pool_ignoring_the_absorbing_state():
