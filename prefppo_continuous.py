@@ -149,14 +149,15 @@ FIXED_HORIZON_TASKS = ("Ant",)
 def fill_in_runtime_args(args: Args) -> None:
     """CleanRL's fields computed in runtime, the task's segment length and whether its episodes have a fixed horizon."""
     dt = check_env(args.env_id)
+    task = args.env_id.split("-")[0]
     args.batch_size = int(args.num_envs * args.num_steps)
     args.minibatch_size = int(args.batch_size // args.num_minibatches)
     args.num_iterations = args.total_timesteps // args.batch_size
     if args.fixed_horizon is None:  # PPO on the true reward keeps the standard env's ends: the published baseline
-        args.fixed_horizon = args.reward_source == "pref" and args.env_id.split("-")[0] in FIXED_HORIZON_TASKS
+        args.fixed_horizon = args.reward_source == "pref" and task in FIXED_HORIZON_TASKS
     if args.reward_source == "pref":
         if args.segment_length is None:
-            args.segment_length = SEGMENT_LENGTH.get(args.env_id.split("-")[0], min(60, round(1.5 / dt)))
+            args.segment_length = SEGMENT_LENGTH.get(task, min(60, round(1.5 / dt)))
         # enough random-policy steps that the initial labels' segments need not overlap: two segments per label
         initial_steps = 2 * args.segment_length * math.ceil(args.initial_label_fraction * args.num_labels)
         args.pool_rollouts = max(1, math.ceil(initial_steps / args.batch_size))
