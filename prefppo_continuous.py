@@ -20,7 +20,7 @@ from torch.distributions.normal import Normal
 from torch.utils.tensorboard import SummaryWriter
 
 from prefrl_utils import fail
-from prefrl_utils.checkpoint import run_folder, save_checkpoint
+from prefrl_utils.checkpoint import episodes_in_progress, resume_episodes, run_folder, save_checkpoint
 from prefrl_utils.checks import FLAG_RANGES, check_args, check_env, check_ranges
 from prefrl_utils.options import OptionalArgs, uses_bpref
 from prefrl_utils.preference_db import mujoco_preference_store
@@ -722,12 +722,12 @@ if __name__ == "__main__":
     recorder = offline.Recorder(args.save_dataset) if args.save_dataset else None
 
     def run_state():
-        """What a checkpoint saves and --resume restores, besides the iteration."""
+        """What a checkpoint saves and --resume restores, besides the iteration and the episodes in progress."""
         state = dict(agent=agent, optimizer=optimizer, global_step=global_step, num_asked=num_asked)
-        state.update(obs_rms=obs_rms, return_rms=return_rms, discounted=discounted_return)
+        state.update(obs_rms=obs_rms, return_rms=return_rms, discounted=discounted_return, learned=learned_return)
         if learn_reward:  # the bootstrap counts too: redrawn, a member would validate on pairs it trained on
             state.update(reward_ensemble=reward_ensemble, reward_optimizer=reward_optimizer)
-            state.update(l2_coef=l2_coef, bootstrap_counts=D.counts)
+            state.update(l2_coef=l2_coef, bootstrap_counts=D.counts, pool=[r._asdict() for r in pool.rollouts])
         return state
 
     # TRY NOT TO MODIFY: start the game
@@ -737,11 +737,16 @@ if __name__ == "__main__":
         start_iteration, global_step = checkpoint["iteration"], checkpoint["global_step"]
         obs_rms, return_rms = checkpoint["obs_rms"], checkpoint["return_rms"]
         discounted_return, num_asked = checkpoint["discounted"], max(checkpoint.get("num_asked", 0), num_asked)
+        learned_return = checkpoint.get("learned", learned_return)
+        if learn_reward:
+            pool.rollouts.extend(Rollout(**rollout) for rollout in checkpoint.get("pool", []))
         print(f"resumed {run_dir} at global_step={global_step}" + (f" with {len(D)} labels" if learn_reward else ""))
     start_time, start_step = time.time(), global_step
     next_raw_obs, _ = envs.reset(seed=args.seed + start_iteration)
     envs.action_space.seed(args.seed + start_iteration)
     next_done = torch.zeros(args.num_envs).to(device)
+    if args.resume and "episodes" in checkpoint:  # a checkpoint before 2026-12-25 starts new episodes, new numbers
+        next_raw_obs, next_done = resume_episodes(envs, checkpoint["episodes"], device)
     rl_total_steps = (args.num_iterations - args.num_random_iterations) * args.batch_size
 
     def schedule(rl_step: int) -> int:
@@ -753,7 +758,10 @@ if __name__ == "__main__":
 
     def save_progress(iteration: int):
         """What --resume needs, as it is after `iteration` (the labels are on disk already)."""
-        save_checkpoint(f"{run_dir}/checkpoint.pt", args=vars(args), iteration=iteration, **run_state())
+        episodes = episodes_in_progress(envs, next_raw_obs, next_done)  # the run goes on as it would have
+        save_checkpoint(
+            f"{run_dir}/checkpoint.pt", args=vars(args), iteration=iteration, episodes=episodes, **run_state()
+        )
 
     def rollout(policy_learns: bool):
         """CleanRL's rollout; returns the actions the env executed. The random policy's states stay out of the

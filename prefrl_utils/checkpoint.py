@@ -2,8 +2,12 @@
 iteration, with the run's arguments; the labels are safe in the run's preference database already."""
 
 import os
+import random
 import time
 
+import gymnasium as gym
+import mujoco
+import numpy as np
 import torch
 
 from prefrl_utils import fail
@@ -62,6 +66,51 @@ def restore(checkpoint: dict, **state):
             value[: len(saved)] = saved
         elif hasattr(value, "load_state_dict"):
             value.load_state_dict(checkpoint[name])
+
+
+def episodes_in_progress(envs, next_raw_obs, next_done) -> dict:
+    """What --resume needs to go on with the episodes in progress, and with the random numbers of now, so that a
+    resumed run is the run it would have been: each env's simulator state (its integration state, the solver's warm
+    start included), random generator and wrappers' counters (the time limit's steps, the oracle's returns)."""
+    integration = mujoco.mjtState.mjSTATE_INTEGRATION
+    envs_state = []
+    for env in envs.envs:
+        model, data = env.unwrapped.model, env.unwrapped.data
+        physics = np.empty(mujoco.mj_stateSize(model, integration))
+        mujoco.mj_getState(model, data, physics, integration)
+        counters = [{k: v for k, v in vars(w).items() if isinstance(v, bool | int | float)} for w in _wrappers(env)]
+        envs_state.append(
+            dict(physics=physics, np_random=env.unwrapped.np_random.bit_generator.state, counters=counters)
+        )
+    rngs = dict(python=random.getstate(), numpy=np.random.get_state(), torch=torch.get_rng_state())
+    if torch.cuda.is_available():
+        rngs["cuda"] = torch.cuda.get_rng_state_all()
+    return dict(envs=envs_state, rngs=rngs, next_raw_obs=next_raw_obs, next_done=next_done.cpu())
+
+
+def resume_episodes(envs, saved: dict, device):
+    """Sets the envs and the random generators back to `episodes_in_progress`'s state; returns the next observation
+    and done flags as they were then."""
+    integration = mujoco.mjtState.mjSTATE_INTEGRATION
+    for env, state in zip(envs.envs, saved["envs"], strict=True):
+        mujoco.mj_setState(env.unwrapped.model, env.unwrapped.data, state["physics"], integration)
+        env.unwrapped.np_random.bit_generator.state = state["np_random"]
+        for wrapper, counters in zip(_wrappers(env), state["counters"], strict=True):
+            vars(wrapper).update(counters)
+    random.setstate(saved["rngs"]["python"])
+    np.random.set_state(saved["rngs"]["numpy"])
+    torch.set_rng_state(saved["rngs"]["torch"])
+    if "cuda" in saved["rngs"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(saved["rngs"]["cuda"])
+    return saved["next_raw_obs"], saved["next_done"].to(device)
+
+
+def _wrappers(env):
+    """The env's wrappers, outermost first; RecordVideo's counters left out (a resumed run's video starts afresh)."""
+    while isinstance(env, gym.Wrapper):
+        if not isinstance(env, gym.wrappers.RecordVideo):
+            yield env
+        env = env.env
 
 
 def save_model(run_dir: str, args, agent, obs_rms=None, reward_ensemble=None, **reward_data) -> str:

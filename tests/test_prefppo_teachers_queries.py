@@ -2,6 +2,7 @@
 (issue 6), each against values known in advance."""
 
 import math
+import sqlite3
 
 import numpy as np
 import pytest
@@ -345,6 +346,38 @@ def test_resume_keeps_each_members_held_out_pairs(run_script, tmp_path):
     after = torch.load(next(run_dir.glob("*.cleanrl_model")), weights_only=False)["bootstrap_counts"]
     assert 0 < labels_then <= len(after) == len(before) == 12
     assert torch.equal(after[:labels_then], before[:labels_then])
+
+
+def test_a_resumed_run_is_the_run_it_would_have_been(run_script, tmp_path):
+    """Killed after a checkpoint and before its rollout's queries, a run resumed goes on exactly: the same episodes
+    (the simulator, the time limit and the oracle's returns set back mid-episode), the same queries from the restored
+    segment pool, the same random numbers; so the same labels, policy and reward ensemble, bit for bit (one install,
+    CPU). Hopper: its random-policy episodes end every few dozen steps, so the checkpoint falls mid-episode."""
+    first_run = run_script("prefppo_continuous.py", *tiny("Hopper-v5"), "--num-labels", "12", "--save-model")
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    (model_path,) = run_dir.glob("*.cleanrl_model")
+    uninterrupted = torch.load(model_path, weights_only=False)
+    checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=False)  # before the last rollout
+    labels_then = checkpoint["num_asked"]
+    labels = stored_preferences(run_dir / "preferences.sqlite")
+    assert 0 < labels_then < len(labels.mu) == 12  # the last rollout asked queries
+    with sqlite3.connect(run_dir / "preferences.sqlite") as con:  # as if killed before they were asked
+        con.execute("DELETE FROM labels WHERE id > ?", (labels_then,))
+    resumed_run = run_script("prefppo_continuous.py", "--resume", f"runs/{run_dir.name}", "--save-model")
+    resumed = torch.load(model_path, weights_only=False)
+    relabelled = stored_preferences(run_dir / "preferences.sqlite")
+    assert torch.allclose(relabelled.obs, labels.obs, rtol=0, atol=0, equal_nan=True)  # NaN: the absorbing state
+    assert torch.equal(relabelled.mu, labels.mu)
+    for part in ("agent", "reward_ensemble"):
+        for name, value in uninterrupted[part].items():
+            assert torch.equal(resumed[part][name], value), f"{part}.{name}"
+    assert torch.equal(resumed["bootstrap_counts"], uninterrupted["bootstrap_counts"])
+
+    def last_rollouts_episodes(stdout):
+        lines = [line for line in stdout.splitlines() if "episodic_return" in line]
+        return [line for line in lines if int(line.split(",")[0].split("=")[1]) > checkpoint["global_step"]]
+
+    assert last_rollouts_episodes(resumed_run.stdout) == last_rollouts_episodes(first_run.stdout) != []
 
 
 def test_a_resumed_offline_run_does_not_pre_train_again(run_script, tmp_path):

@@ -468,6 +468,43 @@ def test_fixed_horizon_on_a_pendulum_reports_the_standard_episode_up_to_where_it
     assert info["standard_return"] == pytest.approx(standard_return, rel=1e-9)
 
 
+@pytest.mark.parametrize("env_id", ["HalfCheetah-v5", "Hopper-v5"])
+def test_a_resumed_episode_goes_on_as_it_would_have(env_id):
+    """episodes_in_progress / resume_episodes: a checkpoint 10 steps before the time limit, restored into fresh envs
+    (reset with another seed), goes on to the same observations, rewards and truncation at step 1000, with the same
+    standard and training returns; the random generators as they were. Under the fixed horizon Hopper runs on after
+    its fall, so its standard episode (ended then) is carried across the checkpoint too."""
+    from prefrl_utils.checkpoint import episodes_in_progress, resume_episodes
+
+    def vector_env():
+        fns = [make_env(env_id, 0, False, "", fixed_horizon=True, oracle_reward=True)]
+        return gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+
+    actions = np.random.default_rng(0).uniform(-1, 1, (1012, 1, vector_env().single_action_space.shape[0]))
+    envs = vector_env()
+    next_obs, _ = envs.reset(seed=1)
+    for action in actions[:990]:
+        next_obs, *_ = envs.step(action)
+    torch.manual_seed(5)
+    saved = episodes_in_progress(envs, next_obs, torch.zeros(1))
+    expected_draw = torch.rand(3)
+    resumed = vector_env()
+    resumed.reset(seed=2)
+    torch.manual_seed(6)
+    resumed_obs, _ = resume_episodes(resumed, saved, "cpu")
+    assert np.array_equal(resumed_obs, next_obs)
+    assert torch.equal(torch.rand(3), expected_draw)  # the random generators of then
+    for t, action in enumerate(actions[990:], start=990):
+        obs, reward, terminated, truncated, info = envs.step(action)
+        resumed_obs, resumed_reward, resumed_terminated, resumed_truncated, resumed_info = resumed.step(action)
+        assert np.array_equal(obs, resumed_obs) and np.array_equal(reward, resumed_reward), t
+        assert not terminated.any() and not resumed_terminated.any()
+        assert truncated[0] == resumed_truncated[0] == (t == 999)  # the time limit counts on from the checkpoint's 990
+        if t == 999:
+            for key in ("standard_return", "standard_length", "training_return"):
+                assert info["final_info"][key] == resumed_info["final_info"][key], key
+
+
 def test_reward_model_inputs_are_standardised_once_by_the_pool_ignoring_the_absorbing_state():
     """fit_input_scale: each input dimension (obs, actions, squared actions) at mean 0 and std 1 over the steps it was
     given, NaN (absorbing) steps left out, a constant dimension kept as it is; the scale is then part of the model,
