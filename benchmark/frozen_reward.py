@@ -10,7 +10,7 @@ PPO is paid differs. With `--random-phase-only`, nothing of preference learning 
 before RL: no teacher, no reward model, and PPO paid the env's own reward, as `--reward-source env` pays it.
 
     python benchmark/frozen_reward.py --checkpoint benchmark/work/Hopper-v5__pref1400__1/runs/*/checkpoint.pt \\
-        --env-id Hopper-v5 --seed 1 --exp-name frozen
+        --seed 1 --exp-name frozen
     python benchmark/frozen_reward.py --oracle --env-id Hopper-v5 --seed 1 --exp-name oracle-paid
     python benchmark/frozen_reward.py --random-phase-only --env-id Hopper-v5 --seed 1 --exp-name randphase
 """
@@ -47,6 +47,8 @@ if __name__ == "__main__":
     parser.add_argument(
         "--recenter", action="store_true", help="with --oracle: centre its reward on every rollout, not scale it"
     )
+    parser.add_argument("--env-id", help="the task; with --checkpoint, the checkpoint's run's (the default)")
+    parser.add_argument("--fixed-horizon", help="True or False; with --checkpoint, the default is its run's")
     options, args = parser.parse_known_args()  # the rest goes to prefppo_continuous.py
     if options.checkpoint and not options.checkpoint.is_file():
         parser.error(f"--checkpoint {options.checkpoint}: no such file; give a run's runs/<run>/checkpoint.pt")
@@ -75,7 +77,13 @@ if __name__ == "__main__":
 
         # built before the run seeds its generators: its throwaway initial weights leave the run's random stream as is
         checkpoint = torch.load(options.checkpoint, weights_only=False, map_location="cpu")
-        probe = gym.make(checkpoint["args"]["env_id"])
+        run = checkpoint["args"]
+        if options.env_id not in (None, run["env_id"]):
+            parser.error(f"--env-id {options.env_id}: {options.checkpoint}'s reward is {run['env_id']}'s; leave it out")
+        options.env_id = run["env_id"]
+        if options.fixed_horizon is None and "fixed_horizon" in run:  # the episodes r̂ was learned in (Ant's)
+            options.fixed_horizon = str(run["fixed_horizon"])
+        probe = gym.make(run["env_id"])
         obs_dim, act_dim = probe.observation_space.shape[0], probe.action_space.shape[0]
         frozen = saved_reward_ensemble(checkpoint, obs_dim, act_dim)
 
@@ -84,6 +92,8 @@ if __name__ == "__main__":
                 return frozen.to(obs.device).fit_normalization(obs, actions, center=True)
             return frozen.to(obs.device)(obs, actions)
 
+    for flag, value in {"--env-id": options.env_id, "--fixed-horizon": options.fixed_horizon}.items():
+        args += [flag, value] if value is not None else []
     with tempfile.TemporaryDirectory() as folder:
         patched = Path(folder) / SCRIPT.name
         patched.write_text(source)

@@ -123,6 +123,22 @@ def test_frozen_reward_diagnostic_pays_ppo_the_checkpoint_reward_or_the_oracle(r
     assert oracle_paid["reward/true_reward_correlation"][0] == pytest.approx(1.0)
 
 
+def test_frozen_reward_diagnostic_runs_the_task_and_horizon_of_the_checkpoint(run_script, tmp_path):
+    """--checkpoint: the frozen r̂ is paid in episodes like those it was learned in (a run's --fixed-horizon, as Ant's
+    default), on its own task; another --env-id is a one-line error."""
+    flags = [*TINY, "--num-labels", "10"]
+    run_script("prefppo_continuous.py", "--env-id", "Hopper-v5", *flags, "--fixed-horizon", "True", "--exp-name", "fh")
+    (checkpoint,) = (tmp_path / "runs").glob("*fh*/checkpoint.pt")
+    other_task = run_script("benchmark/frozen_reward.py", "--checkpoint", str(checkpoint), "--env-id",
+                            "HalfCheetah-v5", *flags, check=False)  # fmt: skip
+    lines = other_task.stderr.strip().splitlines()
+    assert other_task.returncode != 0 and len(lines) == 1 and "reward is Hopper-v5's" in lines[0], other_task.stderr
+    run_script("benchmark/frozen_reward.py", "--checkpoint", str(checkpoint), *flags, "--exp-name", "frozen")
+    frozen = scalars(next((tmp_path / "runs").glob("*frozen*")))
+    # a random Hopper falls within a few dozen steps; in the fixed horizon every episode runs to the time limit
+    assert len(frozen["charts/training_return"]) == 3  # 3072 steps: episodes end at 1000, 2000, 3000
+
+
 def test_final_reward_diagnostic_fits_a_runs_reward_to_the_oracles(run_script, tmp_path):
     """benchmark/final_reward.py on a finished run's checkpoint: its final policy's steps, r̂ against the oracle."""
     run_script("prefppo_continuous.py", "--env-id", "Hopper-v5", *TINY, "--num-labels", "10", "--exp-name", "final")
