@@ -407,8 +407,9 @@ def train_reward_ensemble(
         with torch.no_grad():
             held_out, decided = (counts == 0).float(), (mu != 0.5).float()
             correct = ((returns[..., 0] > returns[..., 1]).float() == mu).float()
-            batch = [loss * counts, counts, loss * held_out, held_out, correct * held_out * decided, held_out * decided]
-            for name, value in zip(names, batch, strict=True):
+            batch = dict(loss=loss * counts, weight=counts, val_loss=loss * held_out, val_weight=held_out)
+            batch.update(val_correct=correct * held_out * decided, val_decided=held_out * decided)
+            for name, value in batch.items():
                 totals[name] += value.sum(1)
     train_loss = totals["loss"] / totals["weight"].clamp_min(1)
     # NaN for a member that held no pair out yet (as Atari's weighted_mean): a 0 would pull the logged mean down

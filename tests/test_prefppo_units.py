@@ -37,6 +37,20 @@ from prefrl_utils.checks import FLAG_RANGES, check_ranges
 from prefrl_utils.offline import sample_segments
 
 
+def standard_episode(env_id: str, actions: np.ndarray, seed: int) -> tuple[float, int]:
+    """The standard env's return and length, stepped with `actions` from `reset(seed)` to its first end: what a fixed
+    horizon's episode must report as its standard one."""
+    standard = gym.make(env_id)
+    standard.reset(seed=seed)
+    standard_return = 0.0
+    for length, action in enumerate(actions, start=1):
+        _, reward, terminated, truncated, _ = standard.step(action)
+        standard_return += reward
+        if terminated or truncated:
+            return standard_return, length
+    return standard_return, len(actions)
+
+
 def test_bradley_terry_loss_matches_hand_computation():
     returns = torch.tensor([[1.0, 0.0], [1.0, 0.0], [0.0, 2.0]])
     mu = torch.tensor([1.0, 0.0, 0.5])
@@ -322,21 +336,11 @@ def test_training_env_never_terminates_and_reports_the_standard_return():
         assert reward == pytest.approx(info["reward_forward"] + info["reward_ctrl"] + healthy_term)
         assert not terminated
         assert truncated == (t == 999)
-    fixed_info = info
-
-    standard = gym.make("Hopper-v5")
-    standard.reset(seed=3)
-    standard_return, length = 0.0, 0
-    for action in actions:
-        _, reward, terminated, truncated, _ = standard.step(action)
-        standard_return += reward
-        length += 1
-        if terminated or truncated:
-            break
+    standard_return, length = standard_episode("Hopper-v5", actions, seed=3)
     assert length < 200  # a random Hopper falls early
-    assert fixed_info["standard_length"] == length
-    assert fixed_info["standard_return"] == pytest.approx(standard_return, rel=1e-9)
-    assert fixed_info["training_return"] == pytest.approx(fixed_return, rel=1e-9)
+    assert info["standard_length"] == length
+    assert info["standard_return"] == pytest.approx(standard_return, rel=1e-9)
+    assert info["training_return"] == pytest.approx(fixed_return, rel=1e-9)
     assert fixed_return < -500  # lying on the ground for most of the episode costs 1 per step, less what it crawls
 
 
@@ -450,19 +454,13 @@ def test_fixed_horizon_on_a_pendulum_reports_the_standard_episode_up_to_where_it
     """InvertedDoublePendulum has no terminate_when_unhealthy: the env's own termination is hidden from the learner,
     and the standard episode is the part up to the first one."""
     env = make_env("InvertedDoublePendulum-v5", 0, False, "", fixed_horizon=True)()
-    standard = gym.make("InvertedDoublePendulum-v5")
     actions = np.random.default_rng(0).uniform(-1, 1, (1000, env.action_space.shape[0]))
     env.reset(seed=3)
-    standard.reset(seed=3)
-    standard_return, standard_length, standard_done = 0.0, 0, False
     for t, action in enumerate(actions):
         _, _, terminated, truncated, info = env.step(action)
         assert not terminated
         assert truncated == (t == 999)
-        if not standard_done:
-            _, reward, standard_done, _, _ = standard.step(action)
-            standard_return += reward
-            standard_length += 1
+    standard_return, standard_length = standard_episode("InvertedDoublePendulum-v5", actions, seed=3)
     assert standard_length < 100  # random actions end the standard episode early
     assert info["standard_length"] == standard_length
     assert info["standard_return"] == pytest.approx(standard_return, rel=1e-9)
