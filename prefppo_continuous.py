@@ -746,8 +746,8 @@ if __name__ == "__main__":
     next_raw_obs, _ = envs.reset(seed=args.seed + start_iteration)
     envs.action_space.seed(args.seed + start_iteration)
     next_done = torch.zeros(args.num_envs).to(device)
-    if args.resume and "episodes" in checkpoint:  # a checkpoint before 2026-12-25 starts new episodes, new numbers
-        next_raw_obs, next_done = resume_episodes(envs, checkpoint["episodes"], device)
+    if args.resume and checkpoint.get("episodes"):  # a checkpoint before 2026-12-25 starts new episodes, new numbers
+        next_raw_obs, next_done = resume_episodes(envs, checkpoint["episodes"], next_raw_obs, next_done)
     rl_total_steps = (args.num_iterations - args.num_random_iterations) * args.batch_size
 
     def schedule(rl_step: int) -> int:

@@ -6,7 +6,6 @@ import random
 import time
 
 import gymnasium as gym
-import mujoco
 import numpy as np
 import torch
 
@@ -68,48 +67,57 @@ def restore(checkpoint: dict, **state):
             value.load_state_dict(checkpoint[name])
 
 
-def episodes_in_progress(envs, next_raw_obs, next_done) -> dict:
+def episodes_in_progress(envs, next_raw_obs, next_done) -> dict | None:
     """What --resume needs to go on with the episodes in progress, and with the random numbers of now, so that a
-    resumed run is the run it would have been: each env's simulator state (its integration state, the solver's warm
-    start included), random generator and wrappers' counters (the time limit's steps, the oracle's returns)."""
-    integration = mujoco.mjtState.mjSTATE_INTEGRATION
+    resumed run is the run it would have been: each env's simulator data (the state, the solver's warm start and what
+    is derived from them, such as the body positions Ant's reward reads before it steps), random generator and
+    wrappers' counters (the time limit's steps, the oracle's returns, the video's episode ids). None for an env that
+    is not MuJoCo's: its run resumes with new episodes."""
+    from gymnasium.envs.mujoco import MujocoEnv
+
+    if not all(isinstance(env.unwrapped, MujocoEnv) for env in envs.envs):
+        return None
     envs_state = []
     for env in envs.envs:
-        model, data = env.unwrapped.model, env.unwrapped.data
-        physics = np.empty(mujoco.mj_stateSize(model, integration))
-        mujoco.mj_getState(model, data, physics, integration)
-        counters = [{k: v for k, v in vars(w).items() if isinstance(v, bool | int | float)} for w in _wrappers(env)]
-        envs_state.append(
-            dict(physics=physics, np_random=env.unwrapped.np_random.bit_generator.state, counters=counters)
-        )
+        counters = [
+            {k: v for k, v in vars(w).items() if isinstance(v, bool | int | float | np.generic)} for w in _wrappers(env)
+        ]
+        np_random = env.unwrapped.np_random.bit_generator.state
+        envs_state.append(dict(sim_data=env.unwrapped.data, np_random=np_random, counters=counters))
     rngs = dict(python=random.getstate(), numpy=np.random.get_state(), torch=torch.get_rng_state())
-    if torch.cuda.is_available():
-        rngs["cuda"] = torch.cuda.get_rng_state_all()
+    if next_done.is_cuda:  # the run's GPU's generator (dropout masks, sampled actions)
+        rngs["cuda"] = torch.cuda.get_rng_state(next_done.device)
     return dict(envs=envs_state, rngs=rngs, next_raw_obs=next_raw_obs, next_done=next_done.cpu())
 
 
-def resume_episodes(envs, saved: dict, device):
+def resume_episodes(envs, saved: dict, next_raw_obs, next_done):
     """Sets the envs and the random generators back to `episodes_in_progress`'s state; returns the next observation
-    and done flags as they were then."""
-    integration = mujoco.mjtState.mjSTATE_INTEGRATION
+    and done flags as they were then (or those given, with new episodes, for envs of another wrapper stack)."""
+    import mujoco
+
+    if [len(list(_wrappers(env))) for env in envs.envs] != [len(state["counters"]) for state in saved["envs"]]:
+        print("the checkpoint's envs were wrapped otherwise (another gymnasium?): the run resumes with new episodes")
+        return next_raw_obs, next_done
     for env, state in zip(envs.envs, saved["envs"], strict=True):
-        mujoco.mj_setState(env.unwrapped.model, env.unwrapped.data, state["physics"], integration)
+        mujoco.mj_copyData(env.unwrapped.data, env.unwrapped.model, state["sim_data"])
         env.unwrapped.np_random.bit_generator.state = state["np_random"]
         for wrapper, counters in zip(_wrappers(env), state["counters"], strict=True):
             vars(wrapper).update(counters)
+            if isinstance(wrapper, gym.wrappers.RecordVideo):  # the episode ids go on; the episode in progress unfilmed
+                wrapper.recording = False
+                wrapper.recorded_frames = []
     random.setstate(saved["rngs"]["python"])
     np.random.set_state(saved["rngs"]["numpy"])
     torch.set_rng_state(saved["rngs"]["torch"])
-    if "cuda" in saved["rngs"] and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(saved["rngs"]["cuda"])
-    return saved["next_raw_obs"], saved["next_done"].to(device)
+    if next_done.is_cuda and "cuda" in saved["rngs"]:
+        torch.cuda.set_rng_state(saved["rngs"]["cuda"], next_done.device)
+    return saved["next_raw_obs"], saved["next_done"].to(next_done.device)
 
 
 def _wrappers(env):
-    """The env's wrappers, outermost first; RecordVideo's counters left out (a resumed run's video starts afresh)."""
+    """The env's wrappers, outermost first."""
     while isinstance(env, gym.Wrapper):
-        if not isinstance(env, gym.wrappers.RecordVideo):
-            yield env
+        yield env
         env = env.env
 
 

@@ -466,12 +466,13 @@ def test_fixed_horizon_on_a_pendulum_reports_the_standard_episode_up_to_where_it
     assert info["standard_return"] == pytest.approx(standard_return, rel=1e-9)
 
 
-@pytest.mark.parametrize("env_id", ["HalfCheetah-v5", "Hopper-v5"])
+@pytest.mark.parametrize("env_id", ["HalfCheetah-v5", "Hopper-v5", "Ant-v5"])
 def test_a_resumed_episode_goes_on_as_it_would_have(env_id):
     """episodes_in_progress / resume_episodes: a checkpoint 10 steps before the time limit, restored into fresh envs
     (reset with another seed), goes on to the same observations, rewards and truncation at step 1000, with the same
     standard and training returns; the random generators as they were. Under the fixed horizon Hopper runs on after
-    its fall, so its standard episode (ended then) is carried across the checkpoint too."""
+    its fall, so its standard episode (ended then) is carried across the checkpoint too; Ant's reward reads the body
+    positions the last step left, before it steps."""
     from prefrl_utils.checkpoint import episodes_in_progress, resume_episodes
 
     def vector_env():
@@ -487,9 +488,9 @@ def test_a_resumed_episode_goes_on_as_it_would_have(env_id):
     saved = episodes_in_progress(envs, next_obs, torch.zeros(1))
     expected_draw = torch.rand(3)
     resumed = vector_env()
-    resumed.reset(seed=2)
+    reset_obs, _ = resumed.reset(seed=2)
     torch.manual_seed(6)
-    resumed_obs, _ = resume_episodes(resumed, saved, "cpu")
+    resumed_obs, _ = resume_episodes(resumed, saved, reset_obs, torch.zeros(1))
     assert np.array_equal(resumed_obs, next_obs)
     assert torch.equal(torch.rand(3), expected_draw)  # the random generators of then
     for t, action in enumerate(actions[990:], start=990):
@@ -501,6 +502,15 @@ def test_a_resumed_episode_goes_on_as_it_would_have(env_id):
         if t == 999:
             for key in ("standard_return", "standard_length", "training_return"):
                 assert info["final_info"][key] == resumed_info["final_info"][key], key
+
+
+def test_a_run_on_an_env_that_is_not_mujocos_resumes_with_new_episodes():
+    """check_env takes any env of continuous actions; only MuJoCo's simulator data is saved with a checkpoint."""
+    from prefrl_utils.checkpoint import episodes_in_progress
+
+    envs = gym.vector.SyncVectorEnv([make_env("Pendulum-v1", 0, False, "", fixed_horizon=False)])
+    next_obs, _ = envs.reset(seed=0)
+    assert episodes_in_progress(envs, next_obs, torch.zeros(1)) is None
 
 
 def test_reward_model_inputs_are_standardised_once_by_the_pool_ignoring_the_absorbing_state():
