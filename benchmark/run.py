@@ -186,8 +186,22 @@ def final_policy_return(folder: Path) -> dict:
 
 
 def run_one(args: Args, env_id: str, config: str, seed: int) -> dict:
+    """Runs (or continues, or only collects) one row, holding its folder's lock: a second runner given the same row
+    skips it, and the lock goes with the process that held it, however it ends."""
     folder = args.work / f"{env_id}__{config}__{seed}"
     folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / "runner.lock", "w") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(f"skipped {folder}: another runner is running it", flush=True)
+            return {}
+        except OSError:  # a file system without locks (some NFS): the log's age is then the only guard
+            pass
+        return run_locked(args, env_id, config, seed, folder)
+
+
+def run_locked(args: Args, env_id: str, config: str, seed: int, folder: Path) -> dict:
     script = "prefa2c_atari.py" if is_atari(env_id) else "prefppo_continuous.py"
     command = [sys.executable, str(REPO / script), "--env-id", env_id, "--seed", str(seed),
                "--total-timesteps", str(steps_of(args, env_id)), "--no-cuda", "--save-model",

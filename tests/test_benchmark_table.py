@@ -1,7 +1,10 @@
 """benchmark/run.py's table (the ratio of means to PPO, its bootstrap interval) and final_reward.py's measures, against
 hand computations; an Atari grid run continued from its checkpoint."""
 
+import contextlib
 import csv
+import fcntl
+import io
 import os
 import re
 import shutil
@@ -206,6 +209,23 @@ def test_a_mujoco_grid_run_stopped_by_a_sessions_end_continues_from_its_checkpoi
     assert int(row["total_timesteps"]) == 8192 and np.isfinite(float(row["final_return_50ep"]))
     (curve,) = load_benchmark("run").read_rows(tmp_path / "fig1-curves.csv")  # kept beside the row, for the figures
     assert len(curve["charts/episodic_return"].split()) == 101 and curve["seed"] == "1"
+
+
+def test_a_row_another_runner_holds_is_skipped(tmp_path):
+    """Two runners given the same row: the second skips it while the first holds the row's lock, before it reads the
+    row's log (whose 5-minute guard a run's quiet eval can outlast)."""
+    run = load_benchmark("run")
+    grid = dict(envs=["Hopper-v5"], configs=["env"], seeds=[1], csv=tmp_path / "fig1.csv", work=tmp_path / "work")
+    args = run.Args(**grid, total_timesteps=512, script_flags="--num-steps 512 --eval-episodes 0")  # if run: seconds
+    folder = tmp_path / "work" / "Hopper-v5__env__1"
+    folder.mkdir(parents=True)
+    with open(folder / "runner.lock", "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)
+        output = io.StringIO()
+        with contextlib.redirect_stdout(output):
+            assert run.run_one(args, "Hopper-v5", "env", 1) == {}
+    assert "another runner is running it" in output.getvalue()
+    assert not (folder / "log.txt").exists()  # nothing started
 
 
 @pytest.mark.slow
