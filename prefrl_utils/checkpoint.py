@@ -83,7 +83,8 @@ def episodes_in_progress(envs, next_raw_obs, next_done) -> dict | None:
             {k: v for k, v in vars(w).items() if isinstance(v, bool | int | float | np.generic)} for w in _wrappers(env)
         ]
         np_random = env.unwrapped.np_random.bit_generator.state
-        envs_state.append(dict(sim_data=env.unwrapped.data, np_random=np_random, counters=counters))
+        wrappers = [type(w).__name__ for w in _wrappers(env)]
+        envs_state.append(dict(sim_data=env.unwrapped.data, np_random=np_random, counters=counters, wrappers=wrappers))
     rngs = dict(python=random.getstate(), numpy=np.random.get_state(), torch=torch.get_rng_state())
     if next_done.is_cuda:  # the run's GPU's generator (dropout masks, sampled actions)
         rngs["cuda"] = torch.cuda.get_rng_state(next_done.device)
@@ -95,7 +96,13 @@ def resume_episodes(envs, saved: dict, next_raw_obs, next_done):
     and done flags as they were then (or those given, with new episodes, for envs of another wrapper stack)."""
     import mujoco
 
-    if [len(list(_wrappers(env))) for env in envs.envs] != [len(state["counters"]) for state in saved["envs"]]:
+    def same_wrappers(env, state) -> bool:
+        """The counters are restored wrapper by wrapper, outermost first; a checkpoint from before 2026-12-25 names
+        no wrappers, and its stack is matched by length alone."""
+        names = [type(w).__name__ for w in _wrappers(env)]
+        return len(state["counters"]) == len(names) and state.get("wrappers", names) == names
+
+    if not all(same_wrappers(env, state) for env, state in zip(envs.envs, saved["envs"], strict=True)):
         print("the checkpoint's envs were wrapped otherwise (another gymnasium?): the run resumes with new episodes")
         return next_raw_obs, next_done
     for env, state in zip(envs.envs, saved["envs"], strict=True):

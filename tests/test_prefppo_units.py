@@ -504,6 +504,29 @@ def test_a_resumed_episode_goes_on_as_it_would_have(env_id):
                 assert info["final_info"][key] == resumed_info["final_info"][key], key
 
 
+def test_a_checkpoint_of_another_wrapper_stack_resumes_with_new_episodes():
+    """resume_episodes restores the wrappers' counters wrapper by wrapper: a checkpoint whose stack names other
+    wrappers (here the same ones in another order, as another gymnasium might wrap) leaves the fresh episodes as they
+    are rather than give one wrapper's counters to another; one from before the names were saved is matched by
+    length."""
+    from prefrl_utils.checkpoint import episodes_in_progress, resume_episodes
+
+    envs = gym.vector.SyncVectorEnv([make_env("Hopper-v5", 0, False, "", fixed_horizon=False)])
+    next_obs, _ = envs.reset(seed=1)
+    for _ in range(5):
+        next_obs, *_ = envs.step(envs.action_space.sample())
+    saved = episodes_in_progress(envs, next_obs, torch.zeros(1))
+    assert saved["envs"][0]["wrappers"][:2] == ["ClipAction", "OracleReward"]
+    resumed = gym.vector.SyncVectorEnv([make_env("Hopper-v5", 0, False, "", fixed_horizon=False)])
+    reset_obs, _ = resumed.reset(seed=2)
+    assert np.array_equal(resume_episodes(resumed, saved, reset_obs, torch.zeros(1))[0], next_obs)
+    unnamed = {**saved, "envs": [{k: v for k, v in saved["envs"][0].items() if k != "wrappers"}]}  # before 2026-12-25
+    assert np.array_equal(resume_episodes(resumed, unnamed, reset_obs, torch.zeros(1))[0], next_obs)
+    saved["envs"][0]["wrappers"].reverse()
+    saved["envs"][0]["counters"].reverse()
+    assert np.array_equal(resume_episodes(resumed, saved, reset_obs, torch.zeros(1))[0], reset_obs)
+
+
 def test_a_run_on_an_env_that_is_not_mujocos_resumes_with_new_episodes():
     """check_env takes any env of continuous actions; only MuJoCo's simulator data is saved with a checkpoint."""
     from prefrl_utils.checkpoint import episodes_in_progress
