@@ -12,13 +12,14 @@ policy's own noise. PPO's checkpoints (`--reward-source env`) have no reward ens
     python benchmark/final_reward.py benchmark/work/rerun/Hopper-v5__*/runs/*/checkpoint.pt --steps 0 --episodes 50
 """
 
-import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import torch
+import tyro
 from gymnasium.wrappers.utils import RunningMeanStd
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -88,17 +89,28 @@ def stochastic_return(agent, obs_rms, env_id: str, episodes: int, action_std=Non
     return np.array(returns), np.array(lengths)
 
 
+@dataclasses.dataclass
+class Args:
+    checkpoints: tyro.conf.Positional[tuple[Path, ...]]
+    """runs' runs/<run>/checkpoint.pt, or the final <run>/*.cleanrl_model"""
+    steps: int = 8000
+    """steps of the final policy to fit r̂ on (0: none)"""
+    episodes: int = 0
+    """whole standard-env episodes to play (0: none)"""
+    action_std: float | None = None
+    """the episodes' action std (default: the policy's)"""
+
+
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument(
-        "checkpoints", nargs="+", type=Path, help="runs' runs/<run>/checkpoint.pt, or the final <run>/*.cleanrl_model"
-    )
-    parser.add_argument("--steps", type=int, default=8000, help="steps of the final policy to fit r̂ on (0: none)")
-    parser.add_argument("--episodes", type=int, default=0, help="whole standard-env episodes to play (0: none)")
-    parser.add_argument(
-        "--action-std", type=float, default=None, help="the episodes' action std (default: the policy's)"
-    )
-    options = parser.parse_args()
+    options = tyro.cli(Args, description=__doc__.split("\n\n")[0])
+    if not options.checkpoints:
+        sys.exit("error: give one or more runs' runs/<run>/checkpoint.pt or <run>/*.cleanrl_model files")
+    if options.steps < 0 or options.episodes < 0:
+        sys.exit(f"error: --steps {options.steps} and --episodes {options.episodes} must be 0 or more")
+    if options.action_std is not None and not options.action_std > 0:
+        sys.exit(f"error: --action-std {options.action_std} must be positive; leave it out for the policy's own")
+    if missing := [str(path) for path in options.checkpoints if not path.is_file()]:
+        sys.exit(f"error: no such checkpoint: {', '.join(missing)}")
     torch.set_num_threads(1)
     for path in options.checkpoints:
         checkpoint = torch.load(path, weights_only=False, map_location="cpu")

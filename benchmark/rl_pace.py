@@ -8,7 +8,7 @@ ratio of the second to the first on an otherwise idle machine.
         --second "prefppo_continuous.py --env-id Hopper-v5 --num-labels 1400 --total-timesteps 1000000"
 """
 
-import argparse
+import dataclasses
 import math
 import os
 import re
@@ -19,6 +19,8 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+
+import tyro
 
 REPO = Path(__file__).resolve().parents[1]
 PROGRESS = re.compile(r"^global_step=(\d+), SPS=")
@@ -57,15 +59,26 @@ def rl_pace(paced: list, skip: float) -> float:
     return (step1 - step0) / (t1 - t0)
 
 
+@dataclasses.dataclass
+class Args:
+    first: str
+    """the baseline's command: a script of the repo and its flags"""
+    second: str
+    """the command compared with it"""
+    seconds: float = 240.0
+    """how long both run, in seconds"""
+    skip: float = 20.0
+    """seconds of RL left out at its start (warm-up)"""
+
+
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--first", required=True, help="the baseline's command: a script of the repo and its flags")
-    parser.add_argument("--second", required=True, help="the command compared with it")
-    parser.add_argument("--seconds", type=float, default=240.0, help="how long both run, in seconds")
-    parser.add_argument("--skip", type=float, default=20.0, help="seconds of RL left out at its start (warm-up)")
-    options = parser.parse_args()
-    if options.seconds <= options.skip:
-        parser.error(f"--seconds {options.seconds} must exceed --skip {options.skip}")
+    options = tyro.cli(Args, description=__doc__.split("\n\n")[0])
+    if not 0 <= options.skip < options.seconds:
+        sys.exit(f"error: --skip {options.skip} must be 0 or more and less than --seconds {options.seconds}")
+    for name in ("first", "second"):
+        script = shlex.split(getattr(options, name))[:1]
+        if not script or not (REPO / script[0]).is_file():
+            sys.exit(f"error: --{name} must start with a script of the repo, such as prefppo_continuous.py")
     paced = {"first": [], "second": []}
     threads = []
     for name, lines in paced.items():

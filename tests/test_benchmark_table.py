@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import REPO, load_benchmark
+from conftest import REPO, assert_one_line_error, load_benchmark
 
 
 def table_rows(markdown) -> dict[str, dict[str, str]]:
@@ -274,3 +274,20 @@ def test_rl_pace_reads_the_rl_progress_lines_of_a_real_run_and_not_the_random_po
     rl_pace.timed_progress(command, seconds=600, paced=paced)
     assert [step for _, step in paced] == [1024, 1536, 2048, 2560, 3072]
     assert [t for t, _ in paced] == sorted(t for t, _ in paced)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("script", "flags", "message"),
+    [
+        ("final_reward.py", [], "give one or more"),
+        ("final_reward.py", ["missing.pt"], "no such checkpoint: missing.pt"),
+        ("final_reward.py", ["missing.pt", "--episodes", "-1"], "--episodes -1"),
+        ("final_reward.py", ["missing.pt", "--action-std", "0"], "--action-std 0.0 must be positive"),
+        ("rl_pace.py", ["--first", "nothing.py", "--second", "prefppo_continuous.py"], "--first must start"),
+        ("rl_pace.py", ["--first", "prefppo_continuous.py", "--second", "prefppo_continuous.py", "--skip=-1"], "-1"),
+    ],
+)
+def test_the_diagnostics_refuse_bad_input_in_one_line(run_script, script, flags, message):
+    """benchmark/final_reward.py and rl_pace.py check their flags before any run starts."""
+    assert_one_line_error(run_script(f"benchmark/{script}", *flags, check=False, no_cuda=False), message)
