@@ -83,7 +83,7 @@ def episodes_in_progress(envs, next_raw_obs, next_done) -> dict | None:
             {k: v for k, v in vars(w).items() if isinstance(v, bool | int | float | np.generic)} for w in _wrappers(env)
         ]
         np_random = env.unwrapped.np_random.bit_generator.state
-        wrappers = [type(w).__name__ for w in _wrappers(env)]
+        wrappers = _wrapper_names(env)
         envs_state.append(dict(sim_data=env.unwrapped.data, np_random=np_random, counters=counters, wrappers=wrappers))
     rngs = dict(python=random.getstate(), numpy=np.random.get_state(), torch=torch.get_rng_state())
     if next_done.is_cuda:  # the run's GPU's generator (dropout masks, sampled actions)
@@ -99,7 +99,7 @@ def resume_episodes(envs, saved: dict, next_raw_obs, next_done):
     def same_wrappers(env, state) -> bool:
         """The counters are restored wrapper by wrapper, outermost first; a checkpoint from before 2026-12-25 names
         no wrappers, and its stack is matched by length alone."""
-        names = [type(w).__name__ for w in _wrappers(env)]
+        names = _wrapper_names(env)
         return len(state["counters"]) == len(names) and state.get("wrappers", names) == names
 
     if not all(same_wrappers(env, state) for env, state in zip(envs.envs, saved["envs"], strict=True)):
@@ -126,6 +126,11 @@ def _wrappers(env):
     while isinstance(env, gym.Wrapper):
         yield env
         env = env.env
+
+
+def _wrapper_names(env) -> list[str]:
+    """The env's wrappers' class names, outermost first: what a checkpoint's counters are matched by."""
+    return [type(w).__name__ for w in _wrappers(env)]
 
 
 def save_model(run_dir: str, args, agent, obs_rms=None, reward_ensemble=None, **reward_data) -> str:
