@@ -24,6 +24,8 @@ from gymnasium.wrappers.utils import RunningMeanStd
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import prefppo_continuous as prefppo  # noqa: E402
+from prefrl_utils import fail  # noqa: E402
+from prefrl_utils.checks import check_ranges  # noqa: E402
 
 
 def saved_obs_rms(obs_rms) -> RunningMeanStd:
@@ -104,13 +106,10 @@ class Args:
 if __name__ == "__main__":
     options = tyro.cli(Args, description=__doc__.split("\n\n")[0])
     if not options.checkpoints:
-        sys.exit("error: give one or more runs' runs/<run>/checkpoint.pt or <run>/*.cleanrl_model files")
-    if options.steps < 0 or options.episodes < 0:
-        sys.exit(f"error: --steps {options.steps} and --episodes {options.episodes} must be 0 or more")
-    if options.action_std is not None and not options.action_std > 0:
-        sys.exit(f"error: --action-std {options.action_std} must be positive; leave it out for the policy's own")
+        fail("give one or more runs' runs/<run>/checkpoint.pt or <run>/*.cleanrl_model files")
+    check_ranges(options, {"steps": "[0, inf)", "episodes": "[0, inf)", "action_std": "(0, inf)"})
     if missing := [str(path) for path in options.checkpoints if not path.is_file()]:
-        sys.exit(f"error: no such checkpoint: {', '.join(missing)}")
+        fail(f"no such checkpoint: {', '.join(missing)}")
     torch.set_num_threads(1)
     for path in options.checkpoints:
         checkpoint = torch.load(path, weights_only=False, map_location="cpu")

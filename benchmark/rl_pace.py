@@ -23,6 +23,10 @@ from pathlib import Path
 import tyro
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+from prefrl_utils import fail  # noqa: E402
+from prefrl_utils.checks import check_ranges  # noqa: E402
+
 PROGRESS = re.compile(r"^global_step=(\d+), SPS=")
 
 
@@ -73,12 +77,13 @@ class Args:
 
 if __name__ == "__main__":
     options = tyro.cli(Args, description=__doc__.split("\n\n")[0])
-    if not 0 <= options.skip < options.seconds:
-        sys.exit(f"error: --skip {options.skip} must be 0 or more and less than --seconds {options.seconds}")
+    check_ranges(options, {"seconds": "(0, inf)", "skip": "[0, inf)"})
+    if options.skip >= options.seconds:
+        fail(f"--skip {options.skip} must be less than --seconds {options.seconds}")
     for name in ("first", "second"):
         script = shlex.split(getattr(options, name))[:1]
         if not script or not (REPO / script[0]).is_file():
-            sys.exit(f"error: --{name} must start with a script of the repo, such as prefppo_continuous.py")
+            fail(f"--{name} must start with a script of the repo, such as prefppo_continuous.py")
     paced = {"first": [], "second": []}
     threads = []
     for name, lines in paced.items():

@@ -282,10 +282,15 @@ def test_rl_pace_reads_the_rl_progress_lines_of_a_real_run_and_not_the_random_po
     [
         ("final_reward.py", [], "give one or more"),
         ("final_reward.py", ["missing.pt"], "no such checkpoint: missing.pt"),
-        ("final_reward.py", ["missing.pt", "--episodes", "-1"], "--episodes -1"),
-        ("final_reward.py", ["missing.pt", "--action-std", "0"], "--action-std 0.0 must be positive"),
+        ("final_reward.py", ["missing.pt", "--episodes", "-1"], "--episodes must be in [0, inf), got -1"),
+        ("final_reward.py", ["missing.pt", "--action-std", "0"], "--action-std must be in (0, inf), got 0.0"),
         ("rl_pace.py", ["--first", "nothing.py", "--second", "prefppo_continuous.py"], "--first must start"),
-        ("rl_pace.py", ["--first", "prefppo_continuous.py", "--second", "prefppo_continuous.py", "--skip=-1"], "-1"),
+        ("rl_pace.py", ["--first=prefppo_continuous.py", "--second=prefppo_continuous.py", "--skip=-1"], "got -1.0"),
+        (
+            "rl_pace.py",
+            ["--first=prefppo_continuous.py", "--second=prefppo_continuous.py", "--seconds=5", "--skip=5"],
+            "--skip 5.0 must be less than --seconds 5.0",
+        ),
     ],
 )
 def test_the_diagnostics_refuse_bad_input_in_one_line(run_script, script, flags, message):
