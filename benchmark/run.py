@@ -463,6 +463,8 @@ def seed_curves(args: Args, rows: list[dict], env_id: str, config: str, tag: str
 
 def draw_seeds(ax, grid, curves, colour: str, label: str):
     """The seeds' mean curve and their min-max band, in one colour, labelled with the number of seeds."""
+    logged = ~np.isnan(curves).all(0)  # not step 0, where no episode has ended yet: NumPy warns of an empty mean there
+    grid, curves = grid[logged], curves[:, logged]
     ax.plot(grid, np.nanmean(curves, 0), color=colour, label=f"{label} ({len(curves)} seeds)")
     ax.fill_between(grid, np.nanmin(curves, 0), np.nanmax(curves, 0), color=colour, alpha=0.2)
 

@@ -109,6 +109,7 @@ def test_a_runs_curves_are_kept_beside_the_csv_and_plotted_without_its_work_fold
     assert training[0, -1] == 60.0
 
 
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # NumPy's mean of an empty slice, where no episode has ended
 def test_a_config_keeps_its_colour_when_the_configs_before_it_have_no_rows(tmp_path, monkeypatch):
     import matplotlib.figure
 
@@ -124,6 +125,7 @@ def test_a_config_keeps_its_colour_when_the_configs_before_it_have_no_rows(tmp_p
     runner.plot(args)
     fig1_panel = figures[0].axes[runner.PAPER_TASKS.index("Hopper-v5")]
     assert [line.get_color() for line in fig1_panel.lines] == [f"C{list(runner.FIG1_CONFIGS).index('pref700')}"]
+    assert fig1_panel.lines[0].get_xdata()[0] == 500  # from the first point where an episode had ended
     assert figures[1].axes[0].lines[0].get_color() == f"C{list(runner.CONFIGS).index('pref700')}" != "C0"
 
 
